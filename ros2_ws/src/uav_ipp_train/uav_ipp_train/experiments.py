@@ -154,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
     parser.add_argument('--egocentric-actor', action='store_true',
                         help="keep the actor's egocentric map view for 'none' (default: off for a like-for-like study)")
+    parser.add_argument('--no-evaluation', action='store_true',
+                        help='train and plot only (e.g. one process per scenario; a final run without it evaluates)')
     parser.add_argument('--no-progress', action='store_true')
     return parser
 
@@ -166,9 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         base = load_mission(args.mission)
         preset = PRESETS[args.preset]
+        # A shortened run keeps the preset's shape: exploration is annealed over the same share of the cycles.
+        shortened = {} if not args.cycles else {
+            'cycles': args.cycles,
+            'eps_anneal_cycles': max(1, round(args.cycles * preset.eps_anneal_cycles / preset.cycles))}
         preset = preset.replace(seed=args.seed, threads=args.threads, mission_path=args.mission or '',
                                 actor=dataclasses.replace(preset.actor, egocentric=args.egocentric_actor),
-                                **({'cycles': args.cycles} if args.cycles else {}))
+                                **shortened)
         encoder_dir = Path(args.encoder_dir) if args.encoder_dir else None
         policies: dict[str, dict[str, Path]] = {}
         figures = []
@@ -183,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
                 policies.setdefault(scenario, {})[encoder] = train_run(run_dir, config, progress)
                 histories[encoder] = read_history(run_dir)
             figures.append(plot_training_curves(scenario, histories, out / f'fig_{scenario}.png', args.smooth))
+        if args.no_evaluation:
+            print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
+                  f'under {out} (no evaluation)')
+            return 0
         rows = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
     except (ValueError, OSError, MissionConfigError) as error:
         print(f'experiments: error: {error}', file=sys.stderr)
