@@ -366,9 +366,10 @@ def save_policy(path: str | os.PathLike, network: ActorNetwork, encoder_path: st
                               output_shape=list(spec.encoder_output_shape))
     state_dict = {k: v.detach().cpu().clone() for k, v in network.state_dict().items()}
     artifact = {'format': POLICY_FORMAT, 'format_version': POLICY_FORMAT_VERSION,
-                'input': _plain(dataclasses.asdict(spec)), 'architecture': _plain(dataclasses.asdict(network.architecture)),
+                'input': plain_values(dataclasses.asdict(spec)),
+                'architecture': plain_values(dataclasses.asdict(network.architecture)),
                 'encoder': encoder_record, 'state_dict': state_dict, 'weights_sha256': state_dict_sha256(state_dict),
-                'library_versions': _plain(library_versions()), 'info': _plain(dict(info or {}))}
+                'library_versions': plain_values(library_versions()), 'info': plain_values(dict(info or {}))}
     buffer = io.BytesIO()
     torch.save(artifact, buffer)
     with atomic_write(path) as f:
@@ -405,12 +406,15 @@ def _error_summary(error: Exception) -> str:
     return (detail or lines or [''])[0]
 
 
-def _plain(value):
-    """Tuples -> lists recursively (plain values that weights_only loading accepts and JSON can show)."""
+def plain_values(value, *, str_keys: bool = True):
+    """Tuples -> lists, numpy scalars -> Python numbers, recursively; tensors and other values pass through.
+
+    The result is what ``torch.load(weights_only=True)`` accepts and JSON can show. ``str_keys`` turns
+    dict keys into strings (artifact metadata); checkpoints keep them (optimizer state is keyed by int)."""
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {(str(k) if str_keys else k): plain_values(v, str_keys=str_keys) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain_values(v, str_keys=str_keys) for v in value]
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, str):

@@ -63,3 +63,51 @@ def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
     assert evaluate_cli.main(['--missions', '0', '--out', str(tmp_path)]) == 2
     assert evaluate_cli.main(['--policies', 'teleport', '--missions', '1', '--out', str(tmp_path)]) == 2
     assert 'unknown team policy' in capsys.readouterr().err
+
+
+def _curves(seeds, roi_entropy, f1):
+    from uav_ipp_train.evaluation import MissionCurves
+    metrics = {'roi_entropy': np.array(roi_entropy, float)[:, None], 'f1': np.array(f1, float)[:, None]}
+    return MissionCurves(list(seeds), metrics, np.zeros((len(seeds), 1)), np.zeros((len(seeds), 2, 1, 3)))
+
+
+def test_paired_comparison_matches_a_hand_computed_t_interval():
+    from uav_ipp_train.evaluation import markdown_paired_table, paired_comparisons
+    seeds = [1, 2, 3, 4]
+    results = {('strip', 'lawnmower'): _curves(seeds, [0.8, 0.7, 0.9, 0.6], [0.5, 0.6, 0.4, 0.7]),
+               ('strip', 'mine'): _curves(seeds, [0.6, 0.6, 0.6, 0.7], [0.6, 0.6, 0.6, 0.6])}
+    [row] = paired_comparisons(results, baselines=('lawnmower',))
+    diff = np.array([-0.2, -0.1, -0.3, 0.1])
+    half = 3.182446305284263 * diff.std(ddof=1) / 2.0            # t(0.975, 3) * s / sqrt(4)
+    assert (row['policy'], row['baseline'], row['missions']) == ('mine', 'lawnmower', 4)
+    assert row['roi_entropy_diff'] == pytest.approx(diff.mean())
+    assert row['roi_entropy_ci95'] == pytest.approx(half)
+    assert row['roi_entropy_win_share'] == 0.75                  # lower entropy wins in 3 of 4 missions
+    assert row['f1_diff'] == pytest.approx(0.05)
+    assert row['f1_win_share'] == 0.5                            # one tie counts as not won
+    assert '| strip | mine | lawnmower | -0.1250 [' in markdown_paired_table([row])
+    results[('strip', 'lawnmower')] = _curves([9, 2, 3, 4], [0.8] * 4, [0.5] * 4)
+    with pytest.raises(ValueError, match='different missions'):
+        paired_comparisons(results, baselines=('lawnmower',))
+
+
+def test_evaluate_cli_compares_a_trained_artifact_by_label(tmp_path, capsys):
+    from uav_ipp_agent.onboard import DEFAULT_POLICY
+    out = tmp_path / 'eval'
+    code = evaluate_cli.main(['--missions', '2', '--envs', '2', '--budget', '3', '--scenarios', 'strip',
+                              '--policies', 'lawnmower', f'shipped={DEFAULT_POLICY}', 'coma', '--out', str(out),
+                              '--no-progress'])
+    assert code == 0
+    summary = json.loads((out / 'summary.json').read_text())
+    rows = {r['policy']: r for r in summary['rows']}
+    assert set(rows) == {'lawnmower', 'shipped', 'coma'}
+    assert rows['shipped']['f1_mean'] == rows['coma']['f1_mean']     # the same artifact flies the same missions
+    assert {(p['policy'], p['baseline']) for p in summary['paired']} == {('shipped', 'lawnmower'),
+                                                                         ('coma', 'lawnmower')}
+    assert 'Paired over the same missions' in (out / 'summary.md').read_text()
+    assert (out / 'map_strip_shipped.png').exists()
+    capsys.readouterr()
+    for bad in ('x=', '=a.pt', 'a/b=x.pt', 'greedy=x.pt'):
+        assert evaluate_cli.main(['--policies', bad, '--missions', '1', '--out', str(tmp_path)]) == 2
+    assert evaluate_cli.main(['--policies', f'gone={tmp_path}/none.pt', '--missions', '1', '--out', str(tmp_path)]) == 2
+    assert 'does not exist' in capsys.readouterr().err

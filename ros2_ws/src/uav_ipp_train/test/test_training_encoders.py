@@ -7,7 +7,8 @@ from uav_ipp_agent.actor import (ActorArchitecture, ActorInputSpec, ActorNetwork
 from uav_ipp_agent.encoders import AutoEncoderMapEncoder, ConvAutoEncoder, PCAEncoder
 from uav_ipp_train.coma import ComaConfig
 from uav_ipp_train.critic import CriticArchitecture
-from uav_ipp_train.training import ActorTeamPolicy, Trainer, TrainConfig, encoded_map_features
+from uav_ipp_train.evaluation import ActorTeamPolicy, encoded_map_features
+from uav_ipp_train.training import Trainer, TrainConfig
 
 MAP_SHAPE = (4, 493, 493)
 TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_cycle=2, cycles=1,

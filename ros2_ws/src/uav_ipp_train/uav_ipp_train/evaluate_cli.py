@@ -1,6 +1,11 @@
 """`evaluate`: fly N held-out missions per scenario per policy; write a table, CSV, JSON and plots.
 
-Example: ros2 run uav_ipp_train evaluate --missions 50 --out runs/eval
+Examples:
+    ros2 run uav_ipp_train evaluate --missions 50 --out runs/eval
+    ros2 run uav_ipp_train evaluate --policies lawnmower coma mine=runs/default/policy.pt --out runs/eval-mine
+
+A policy is a baseline (random, lawnmower, greedy), ``coma`` (the shipped actor) or ``LABEL=PATH``: the actor
+artifact at PATH (with its recorded encoder), reported as LABEL.
 """
 from __future__ import annotations
 
@@ -9,26 +14,32 @@ import csv
 import json
 import os
 import pathlib
+import re
 import sys
 import tempfile
 
 from tqdm import tqdm
 
 from uav_ipp_agent.mission import MissionConfigError, load_mission
+from uav_ipp_agent.onboard import PolicyLoadError
 from uav_ipp_sim.terrain import SCENARIOS
 
 from .evaluation import (BASELINE_PLANNERS, DEFAULT_SCENARIOS, HELD_OUT_SEED_BASE, held_out_seeds,
-                         make_team_policy, markdown_table, run_missions, summary_rows)
+                         make_team_policy, markdown_paired_table, markdown_table, paired_comparisons, run_missions,
+                         summary_rows)
 from .metrics import METRIC_NAMES
 from .plots import plot_map_with_paths, plot_metric_curves
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog='evaluate', description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog='evaluate', description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog='\n'.join(__doc__.splitlines()[2:]))
     parser.add_argument('--mission', help='mission YAML (default: uav_ipp_agent config/mission.yaml)')
     parser.add_argument('--scenarios', nargs='+', default=list(DEFAULT_SCENARIOS),
                         choices=sorted(set(SCENARIOS) - {'image'}))
-    parser.add_argument('--policies', nargs='+', default=list(BASELINE_PLANNERS))
+    parser.add_argument('--policies', nargs='+', default=list(BASELINE_PLANNERS),
+                        help='baselines, coma, or LABEL=PATH of a trained actor artifact')
     parser.add_argument('--missions', type=int, default=50, help='held-out missions per scenario and policy')
     parser.add_argument('--n-agents', type=int, help='team size (default: the mission file\'s)')
     parser.add_argument('--budget', type=int, help='actions per UAV (default: the mission file\'s)')
@@ -48,8 +59,10 @@ def main(argv=None) -> int:
         base = load_mission(args.mission)
         overrides = {k: v for k, v in (('n_agents', args.n_agents), ('budget', args.budget)) if v is not None}
         base = base.replace(**overrides) if overrides else base
-        policies = {name: make_team_policy(name, base) for name in args.policies}
-    except (MissionConfigError, ValueError, OSError) as error:
+        policies = dict(parse_policy(entry) for entry in args.policies)
+        for label, (name, path) in policies.items():
+            make_team_policy(name, base, path)  # fail here, before any mission, on an unknown or bad policy
+    except (MissionConfigError, PolicyLoadError, ValueError, OSError) as error:
         print(f'evaluate: {error}', file=sys.stderr)
         return 2
     out = pathlib.Path(args.out)
@@ -61,10 +74,10 @@ def main(argv=None) -> int:
         for scenario in args.scenarios:
             config = base.replace(scenario=base.scenario.__class__(
                 **{**base.scenario.__dict__, 'name': scenario}))
-            for name in policies:
-                policy = make_team_policy(name, config)
-                results[(scenario, name)] = run_missions(config, policy, seeds, n_envs=args.envs,
-                                                         progress=bar.update)
+            for label, (name, path) in policies.items():
+                policy = make_team_policy(name, config, path)
+                results[(scenario, label)] = run_missions(config, policy, seeds, n_envs=args.envs,
+                                                          progress=bar.update)
             plot_metric_curves({p: results[(scenario, p)] for p in policies},
                                f'{scenario}: {len(seeds)} missions, {config.n_agents} UAVs, budget {config.budget}',
                                out / f'curves_{scenario}.png')
@@ -74,14 +87,30 @@ def main(argv=None) -> int:
                                     config.lattice_spacing, config.area_size,
                                     f'{scenario} / {name} / seed {seeds[0]}', out / f'map_{scenario}_{name}.png')
     rows = summary_rows(results)
+    paired = paired_comparisons(results)
     table = markdown_table(rows)
+    if paired:
+        table += ('\nPaired over the same missions (policy minus baseline; ROI entropy: lower is better, '
+                  'F1: higher is better):\n\n' + markdown_paired_table(paired))
     _write_text(out / 'summary.md', table)
-    _write_text(out / 'summary.json', json.dumps({'mission': base.to_dict(), 'seeds': seeds, 'rows': rows},
-                                                 indent=2))
+    _write_text(out / 'summary.json', json.dumps({'mission': base.to_dict(), 'seeds': seeds, 'rows': rows,
+                                                  'paired': paired}, indent=2))
     _write_mission_csv(out / 'missions.csv', results)
     print(table)
     print(f'evaluate: wrote {out}/summary.md, summary.json, missions.csv and PNG plots')
     return 0
+
+
+def parse_policy(entry: str) -> tuple[str, tuple[str, str]]:
+    """``label -> (team policy name, artifact path)`` of one --policies entry (``name`` or ``LABEL=PATH``)."""
+    label, sep, path = entry.partition('=')
+    if not sep:
+        return entry, (entry, '')
+    if not re.fullmatch(r'[A-Za-z0-9_.-]+', label) or not path:
+        raise ValueError(f'policy {entry!r}: expected LABEL=PATH (LABEL of letters, digits, _ . -) of an actor artifact')
+    if label in BASELINE_PLANNERS:
+        raise ValueError(f'policy {entry!r}: the label {label!r} is a baseline\'s name; pick another')
+    return label, ('coma', path)
 
 
 def _write_text(path: pathlib.Path, text: str) -> None:

@@ -17,8 +17,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from uav_ipp_agent.actor import ActorPolicy, sample_actions
+from uav_ipp_agent.features import MAP_CHANNELS
 from uav_ipp_agent.mission import MissionConfig
-from uav_ipp_agent.onboard import ActorPlanner, make_decider
+from uav_ipp_agent.onboard import make_decider
 from uav_ipp_agent.planners import AgentView
 
 from .metrics import METRIC_NAMES
@@ -37,19 +39,74 @@ def held_out_seeds(n_missions: int, base: int = HELD_OUT_SEED_BASE) -> list[int]
     return [base + i for i in range(n_missions)]
 
 
+def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16) -> np.ndarray:
+    """``(E, N, *encoder output)`` features of every UAV's full-resolution map channels.
+
+    The cost is one full-map pass per channel and UAV (`BatchedMissions.map_channels`) plus the encoder;
+    ``chunk`` UAVs go through the encoder in one call."""
+    e, n = missions.n_envs, missions.n_agents
+    size = missions.config.grid_size
+    pairs = [(env, agent) for env in range(e) for agent in range(n)]
+    out = np.zeros((e * n, *policy.spec.encoder_output_shape), dtype=np.float32)
+    buffer = np.empty((min(chunk, len(pairs)), len(MAP_CHANNELS), size, size), dtype=np.float32)
+    for start in range(0, len(pairs), chunk):
+        block = pairs[start:start + chunk]
+        for k, (env, agent) in enumerate(block):
+            buffer[k] = missions.map_channels(env, agent)
+        out[start:start + len(block)] = policy.encode_maps(buffer[:len(block)])
+    return out.reshape(e, n, *out.shape[1:])
+
+
+def observe(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16):
+    """What the actors see now: planes (E, N, 7, Bh, Bw), masks (E, N, A), encoder features or None.
+
+    Training rollouts and evaluation both read the actors' inputs through this one function."""
+    features = encoded_map_features(missions, policy, chunk) if policy.uses_map_channels else None
+    return missions.actor_observations(), missions.action_masks(), features
+
+
+class ActorTeamPolicy:
+    """A trained actor as a team policy: ``team_policy(missions) -> actions (E, N)``.
+
+    Every UAV of every mission decides from its own observation in one batched forward: the most
+    probable allowed action (as the agent node flies it), or a sample when an ``rng`` is given.
+    `last_probabilities` (E, N, A) holds the policy of the last call."""
+
+    def __init__(self, policy: ActorPolicy, rng: np.random.Generator | None = None, eps: float = 0.0,
+                 encode_chunk: int = 16):
+        self.policy, self.rng, self.eps, self.encode_chunk = policy, rng, eps, encode_chunk
+        self.last_probabilities: np.ndarray | None = None
+
+    @classmethod
+    def load(cls, policy_path, encoder_path=None, **kwargs) -> 'ActorTeamPolicy':
+        return cls(ActorPolicy.load(policy_path, encoder_path), **kwargs)
+
+    def __call__(self, missions: BatchedMissions) -> np.ndarray:
+        planes, masks, features = observe(missions, self.policy, self.encode_chunk)
+        e, n = masks.shape[:2]
+        flat_features = None if features is None else features.reshape(e * n, *features.shape[2:])
+        probabilities = self.policy.probabilities(planes.reshape(e * n, *planes.shape[2:]), masks.reshape(e * n, -1),
+                                                  flat_features, self.eps)
+        self.last_probabilities = probabilities.reshape(e, n, -1)
+        if self.rng is None:
+            return np.argmax(probabilities, axis=-1).astype(np.int64).reshape(e, n)
+        return sample_actions(probabilities, self.rng).reshape(e, n)
+
+
 class OnboardTeamPolicy:
     """Every UAV of every mission decides with the agent node's decider (a baseline or the actor).
 
-    The learned actor is stateless, so one instance serves all UAVs and decides for the whole batch
-    in one forward pass; `last_probabilities` (E, N, 6) holds its action probabilities (NaN for
-    baselines)."""
+    Baselines get one decider per UAV, seeded as the agent nodes seed theirs. The learned actor is
+    stateless, so 'coma' loads it as the agent node does (`make_decider`) and decides for the whole
+    batch with `ActorTeamPolicy`; `last_probabilities` (E, N, 6) holds its action probabilities (NaN
+    for baselines)."""
 
     def __init__(self, name: str, config: MissionConfig, policy_path: str = '', encoder_path: str = ''):
         self.name = name
         self.config = config
-        self.actor: ActorPlanner | None = None
+        self.actor: ActorTeamPolicy | None = None
         if name == 'coma':
-            self.actor = make_decider('coma', config, 0, policy_path, encoder_path)
+            self.actor = ActorTeamPolicy(make_decider('coma', config, 0, policy_path, encoder_path).policy)
         elif name not in BASELINE_PLANNERS:
             raise ValueError(f'unknown team policy {name!r}; known: {", ".join(POLICIES)}')
         self.deciders: dict[int, list] = {}
@@ -64,9 +121,11 @@ class OnboardTeamPolicy:
             self.deciders[int(env)] = [make_decider(self.name, config, i) for i in range(missions.n_agents)]
 
     def __call__(self, missions: BatchedMissions) -> np.ndarray:
-        masks = missions.action_masks()
         if self.actor is not None:
-            return self._actor_actions(missions, masks)
+            actions = self.actor(missions)
+            self.last_probabilities = self.actor.last_probabilities
+            return actions
+        masks = missions.action_masks()
         actions = np.zeros((missions.n_envs, missions.n_agents), dtype=np.int64)
         for env in range(missions.n_envs):
             nodes, links = missions.nodes[env], missions.links[env]
@@ -80,19 +139,6 @@ class OnboardTeamPolicy:
                 actions[env, i] = decider.act(view)
         self.last_probabilities = np.full((*actions.shape, masks.shape[-1]), np.nan)
         return actions
-
-    def _actor_actions(self, missions: BatchedMissions, masks: np.ndarray) -> np.ndarray:
-        policy = self.actor.policy
-        e, n = missions.n_envs, missions.n_agents
-        observations = missions.actor_observations()
-        planes = observations.reshape(e * n, *observations.shape[2:])
-        features = None
-        if policy.uses_map_channels:
-            channels = np.stack([missions.map_channels(env, i) for env in range(e) for i in range(n)])
-            features = policy.encode_maps(channels)
-        probabilities = policy.probabilities(planes, masks.reshape(e * n, -1), features).reshape(e, n, -1)
-        self.last_probabilities = probabilities
-        return np.argmax(probabilities, axis=-1)
 
 
 def make_team_policy(name: str, config: MissionConfig, policy_path: str = '', encoder_path: str = '') -> TeamPolicy:
@@ -171,6 +217,53 @@ def summary_rows(results: dict) -> list[dict]:
         row['return_mean'] = float(curves.rewards.sum(axis=1).mean())
         rows.append(row)
     return rows
+
+
+PAIRED_METRICS = (('roi_entropy', 'min'), ('f1', 'max'))
+
+
+def paired_comparisons(results: dict, baselines: Sequence[str] = BASELINE_PLANNERS,
+                       metrics: Sequence[tuple[str, str]] = PAIRED_METRICS) -> list[dict]:
+    """Every evaluated non-baseline policy against every baseline on the same missions (paired by seed).
+
+    For each metric: the mean of (policy - baseline) over missions with a 95 % t interval, and the share of
+    missions where the policy did better. The missions are shared, so a paired interval separates a real
+    margin from the spread between terrains that the +- std of the summary table mixes in."""
+    from scipy import stats
+
+    rows = []
+    for (scenario, policy), curves in results.items():
+        if policy in baselines:
+            continue
+        for baseline in baselines:
+            other = results.get((scenario, baseline))
+            if other is None:
+                continue
+            if list(other.seeds) != list(curves.seeds):
+                raise ValueError(f'{scenario}: {policy} and {baseline} flew different missions; cannot pair them')
+            row = {'scenario': scenario, 'policy': policy, 'baseline': baseline, 'missions': len(curves.seeds)}
+            for name, better in metrics:
+                diff = curves.final(name) - other.final(name)
+                half = (float(stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff)))
+                        if len(diff) > 1 else float('nan'))
+                row[f'{name}_diff'] = float(diff.mean())
+                row[f'{name}_ci95'] = half
+                row[f'{name}_win_share'] = float(np.mean(diff < 0 if better == 'min' else diff > 0))
+            rows.append(row)
+    return rows
+
+
+def markdown_paired_table(rows: list[dict], metrics: Sequence[tuple[str, str]] = PAIRED_METRICS) -> str:
+    """The paired comparisons as a markdown table: mean difference [95 % interval], share of missions won."""
+    header = '| scenario | policy | vs | ' + ' | '.join(f'{n} diff [95 % CI], missions won' for n, _ in metrics) + ' |'
+    lines = [header, '|' + '---|' * (3 + len(metrics))]
+    for row in rows:
+        cells = []
+        for name, _ in metrics:
+            d, h = row[f'{name}_diff'], row[f'{name}_ci95']
+            cells.append(f'{d:+.4f} [{d - h:+.4f}, {d + h:+.4f}], {row[f"{name}_win_share"]:.0%}')
+        lines.append(f"| {row['scenario']} | {row['policy']} | {row['baseline']} | " + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
 
 
 def markdown_table(rows: list[dict]) -> str:

@@ -66,14 +66,14 @@ import numpy as np
 import torch
 
 from uav_ipp_agent.actor import (ActorArchitecture, ActorInputSpec, ActorNetwork, ActorPolicy, file_sha256,
-                                 sample_actions, save_policy)
+                                 plain_values, sample_actions, save_policy)
 from uav_ipp_agent.encoders import atomic_write, library_versions, load_encoder
 from uav_ipp_agent.features import MAP_CHANNELS
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 
 from .coma import ComaConfig, ComaLearner, EpisodeBatch
 from .critic import CriticArchitecture, CriticNetwork
-from .evaluation import run_missions
+from .evaluation import ActorTeamPolicy, observe, run_missions
 from .missions import BatchedMissions
 
 TRAIN_SEED_BASE = 100_000_000
@@ -142,7 +142,7 @@ class TrainConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return _plain(dataclasses.asdict(self))
+        return plain_values(dataclasses.asdict(self), str_keys=False)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> 'TrainConfig':
@@ -181,55 +181,6 @@ def mission_configs(config: TrainConfig, base: MissionConfig | None = None) -> d
     reward = RewardConfig(alpha=config.reward_alpha, beta=config.reward_beta)
     return {name: base.replace(scenario=dataclasses.replace(base.scenario, name=name), reward=reward)
             for name in config.scenarios}
-
-
-# ---- actor-side observation, shared by training rollouts and evaluation -------------------------------
-
-def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16) -> np.ndarray:
-    """``(E, N, *encoder output)`` features of every UAV's full-resolution map channels.
-
-    The cost is one full-map pass per channel and UAV (`BatchedMissions.map_channels`) plus the encoder;
-    ``chunk`` UAVs go through the encoder in one call."""
-    e, n = missions.n_envs, missions.n_agents
-    size = missions.config.grid_size
-    pairs = [(env, agent) for env in range(e) for agent in range(n)]
-    out = np.zeros((e * n, *policy.spec.encoder_output_shape), dtype=np.float32)
-    buffer = np.empty((min(chunk, len(pairs)), len(MAP_CHANNELS), size, size), dtype=np.float32)
-    for start in range(0, len(pairs), chunk):
-        block = pairs[start:start + chunk]
-        for k, (env, agent) in enumerate(block):
-            buffer[k] = missions.map_channels(env, agent)
-        out[start:start + len(block)] = policy.encode_maps(buffer[:len(block)])
-    return out.reshape(e, n, *out.shape[1:])
-
-
-def observe(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16):
-    """What the actors see now: planes (E, N, 7, Bh, Bw), masks (E, N, A), encoder features or None."""
-    features = encoded_map_features(missions, policy, chunk) if policy.uses_map_channels else None
-    return missions.actor_observations(), missions.action_masks(), features
-
-
-class ActorTeamPolicy:
-    """A trained actor as an evaluation team policy: ``team_policy(missions) -> actions (E, N)``.
-
-    Every UAV decides from its own observation with one batched forward; greedy (the most probable
-    allowed action) unless an ``rng`` is given, in which case actions are sampled."""
-
-    def __init__(self, policy: ActorPolicy, rng: np.random.Generator | None = None, eps: float = 0.0,
-                 encode_chunk: int = 16):
-        self.policy, self.rng, self.eps, self.encode_chunk = policy, rng, eps, encode_chunk
-
-    @classmethod
-    def load(cls, policy_path, encoder_path=None, **kwargs) -> 'ActorTeamPolicy':
-        return cls(ActorPolicy.load(policy_path, encoder_path), **kwargs)
-
-    def __call__(self, missions: BatchedMissions) -> np.ndarray:
-        planes, masks, features = observe(missions, self.policy, self.encode_chunk)
-        e, n = masks.shape[:2]
-        flat_features = None if features is None else features.reshape(e * n, *features.shape[2:])
-        actions = self.policy.act(planes.reshape(e * n, *planes.shape[2:]), masks.reshape(e * n, -1), flat_features,
-                                  greedy=self.rng is None, rng=self.rng, eps=self.eps)
-        return actions.reshape(e, n)
 
 
 # ---- early stopping ------------------------------------------------------------------------------------
@@ -468,7 +419,7 @@ class Trainer:
         """Write the full training state atomically (temp file + fsync + rename)."""
         path = Path(path) if path is not None else self.run_dir / 'checkpoint.pt'
         buffer = io.BytesIO()
-        torch.save(_plain(self.checkpoint_state()), buffer)
+        torch.save(plain_values(self.checkpoint_state(), str_keys=False), buffer)
         with atomic_write(path) as f:
             f.write(buffer.getvalue())
         self._write_history()
@@ -532,7 +483,7 @@ class Trainer:
     @staticmethod
     def _write_json(path: Path, data) -> None:
         with atomic_write(path, 'w') as f:
-            json.dump(_plain(data), f, indent=2)
+            json.dump(plain_values(data, str_keys=False), f, indent=2)
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -550,16 +501,3 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f'checkpoint {path} has format version {state.get("format_version")}, '
                               f'this code reads {CHECKPOINT_FORMAT_VERSION}')
     return state
-
-
-def _plain(value):
-    """Tuples -> lists, numpy scalars -> Python numbers, recursively (tensors pass through)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, str):
-        return str(value)  # str subclasses (torch's TorchVersion) are not weights_only-loadable
-    return value
