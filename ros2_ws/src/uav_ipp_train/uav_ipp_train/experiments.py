@@ -40,8 +40,8 @@ import numpy as np
 from uav_ipp_agent.encoders import atomic_write
 from uav_ipp_agent.mission import MissionConfig, MissionConfigError, load_mission
 
-from .evaluation import (BASELINE_PLANNERS, DEFAULT_SCENARIOS, held_out_seeds, make_team_policy, markdown_table,
-                         run_missions, summary_rows)
+from .evaluation import (BASELINE_PLANNERS, DEFAULT_SCENARIOS, held_out_seeds, make_team_policy,
+                         markdown_paired_table, markdown_table, paired_comparisons, run_missions, summary_rows)
 from .training import PRESETS, Trainer, read_checkpoint
 
 ENCODERS = ('none', 'pca', 'ae')
@@ -120,8 +120,9 @@ def plot_training_curves(scenario: str, histories: dict[str, dict], path: Path, 
 
 
 def evaluate_policies(base: MissionConfig, scenarios: Sequence[str], policies: dict, n_missions: int,
-                      baselines: Sequence[str] = BASELINE_PLANNERS, n_envs: int = 10) -> list[dict]:
-    """Summary rows of every trained policy and baseline on the same held-out missions per scenario."""
+                      baselines: Sequence[str] = BASELINE_PLANNERS, n_envs: int = 10) -> tuple[list[dict], list[dict]]:
+    """Summary rows and paired comparisons of every trained policy and baseline on the same held-out
+    missions per scenario."""
     seeds = held_out_seeds(n_missions)
     results = {}
     for scenario in scenarios:
@@ -132,7 +133,7 @@ def evaluate_policies(base: MissionConfig, scenarios: Sequence[str], policies: d
         for name in baselines:
             results[(scenario, name)] = run_missions(config, make_team_policy(name, config), seeds, n_envs=n_envs,
                                                      keep_maps=0)
-    return summary_rows(results)
+    return summary_rows(results), paired_comparisons(results, baselines)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -193,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
                   f'under {out} (no evaluation)')
             return 0
-        rows = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
+        rows, paired = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
     except (ValueError, OSError, MissionConfigError) as error:
         print(f'experiments: error: {error}', file=sys.stderr)
         return 2
@@ -202,11 +203,13 @@ def main(argv: list[str] | None = None) -> int:
               f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seed {args.seed}; '
               f'{args.eval_missions} held-out missions per scenario and policy (reward: the mission file\'s Eq. 1).',
               '', '## Training curves (paper Figures 10-15: reward, Q, policy entropy per scenario)', '',
-              *[f'- `{f.name}`' for f in figures], '', '## Evaluation', '', table]
+              *[f'- `{f.name}`' for f in figures], '', '## Evaluation', '', table,
+              'Paired over the same missions (trained policy minus baseline; ROI entropy: lower is better, '
+              'F1: higher is better):', '', markdown_paired_table(paired)]
     with atomic_write(out / 'experiments.md', 'w') as f:
         f.write('\n'.join(report))
     with atomic_write(out / 'evaluation.json', 'w') as f:
-        json.dump({'preset': preset.to_dict(), 'rows': rows,
+        json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired,
                    'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}}, f, indent=2)
     print(table)
     print(f'experiments: wrote {out}/experiments.md, evaluation.json and {len(figures)} figures')
