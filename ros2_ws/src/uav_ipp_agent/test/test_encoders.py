@@ -86,6 +86,21 @@ def test_pca_encode_is_projection_of_downsampled_centred_maps():
     assert make_pca(n_components=10).output_shape == (3, 10)  # not a square: flat per channel
 
 
+def test_whitened_pca_divides_scores_and_round_trips(tmp_path):
+    raw = make_pca()
+    scale = np.random.default_rng(3).uniform(0.5, 4.0, (INPUT_SHAPE[0], 121)).astype(np.float32)
+    whitened = PCAEncoder(INPUT_SHAPE, raw.components.numpy(), raw.mean.numpy(), 32, score_scale=scale)
+    maps = random_maps(4)
+    expected = raw.encode(maps).reshape(4, INPUT_SHAPE[0], 121) / scale
+    np.testing.assert_allclose(whitened.encode(maps).reshape(4, INPUT_SHAPE[0], 121), expected, rtol=1e-5, atol=1e-6)
+    loaded = load_encoder(whitened.save(tmp_path / "w.npz"))
+    np.testing.assert_array_equal(loaded.encode(maps), whitened.encode(maps))
+    assert loaded.metadata["config"]["whitened"] and not raw.metadata["config"]["whitened"]
+    np.testing.assert_array_equal(load_encoder(raw.save(tmp_path / "raw.npz")).encode(maps), raw.encode(maps))
+    with pytest.raises(ValueError, match="score_scale"):
+        PCAEncoder(INPUT_SHAPE, raw.components.numpy(), raw.mean.numpy(), 32, score_scale=np.zeros_like(scale))
+
+
 def test_wrong_input_shape_is_refused_with_clear_message():
     with pytest.raises(ValueError, match=r"expects maps of shape \(B, 3, 64, 64\)"):
         InterpolationEncoder(INPUT_SHAPE).encode(np.zeros((2, 3, 32, 32), np.float32))

@@ -310,13 +310,16 @@ class PCAEncoder(MapEncoder):
 
     ``components`` is ``(C, K, D)`` with orthonormal rows, ``mean`` is ``(C, D)``, ``D = downsample_size**2``.
     Output ``(C, k, k)`` when K is a perfect square k*k (121 -> 11 x 11), else ``(C, K)``.
+    ``score_scale`` ``(C, K)``, when given, divides each score (whitening: the fit sets it to the score's
+    standard deviation, so every output has unit variance on the fit maps, as the AE's bounded latents have a
+    fixed scale). Raw scores span 20-40x between the first and the last components.
     """
 
     kind = "pca"
 
     def __init__(self, input_shape: Sequence[int], components: np.ndarray, mean: np.ndarray,
                  downsample_size: int = DEFAULT_DOWNSAMPLE_SIZE, explained_variance_ratio: np.ndarray | None = None,
-                 fit_info: Mapping[str, Any] | None = None):
+                 fit_info: Mapping[str, Any] | None = None, score_scale: np.ndarray | None = None):
         super().__init__(input_shape, fit_info)
         self.downsample_size = int(downsample_size)
         n_channels, n_features = self.input_shape[0], self.downsample_size ** 2
@@ -330,6 +333,12 @@ class PCAEncoder(MapEncoder):
         self.mean = torch.from_numpy(mean)
         self.explained_variance_ratio = (None if explained_variance_ratio is None
                                          else np.asarray(explained_variance_ratio, dtype=np.float64))
+        self.score_scale = None
+        if score_scale is not None:
+            score_scale = np.ascontiguousarray(score_scale, dtype=np.float32)
+            if score_scale.shape != components.shape[:2] or not np.all(np.isfinite(score_scale) & (score_scale > 0)):
+                raise ValueError(f"score_scale must be ({n_channels}, {components.shape[1]}) positive finite values")
+            self.score_scale = torch.from_numpy(score_scale)
 
     @property
     def n_components(self) -> int:
@@ -348,6 +357,8 @@ class PCAEncoder(MapEncoder):
     def _encode(self, maps: torch.Tensor) -> torch.Tensor:
         # (B, C, D) x (C, K, D) -> (B, C, K): one batched product, a (D x K) matmul per channel.
         scores = torch.einsum("bcd,ckd->bck", self._flat_centred(maps), self.components)
+        if self.score_scale is not None:
+            scores = scores / self.score_scale
         return scores.reshape(maps.shape[0], *self.output_shape)
 
     def reconstruct(self, maps: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -359,19 +370,24 @@ class PCAEncoder(MapEncoder):
         return flat.view(x.shape[0], x.shape[1], self.downsample_size, self.downsample_size)
 
     def _config(self) -> dict[str, Any]:
-        return {"downsample_size": self.downsample_size, "n_components": self.n_components}
+        return {"downsample_size": self.downsample_size, "n_components": self.n_components,
+                "whitened": self.score_scale is not None}
 
     def _weights(self) -> dict[str, np.ndarray]:
         weights = {"components": self.components.numpy(), "mean": self.mean.numpy()}
         if self.explained_variance_ratio is not None:
             weights["explained_variance_ratio"] = self.explained_variance_ratio
+        if self.score_scale is not None:
+            weights["score_scale"] = self.score_scale.numpy()
         return weights
 
     @classmethod
     def _from_artifact(cls, metadata, weights):
         config = metadata["config"]
+        if config.get("whitened", False) != ("score_scale" in weights):
+            raise ValueError("pca artifact: 'whitened' in its metadata does not match its weights")
         encoder = cls(metadata["input_shape"], weights["components"], weights["mean"], config["downsample_size"],
-                      weights.get("explained_variance_ratio"), metadata.get("fit"))
+                      weights.get("explained_variance_ratio"), metadata.get("fit"), weights.get("score_scale"))
         if encoder.n_components != config["n_components"]:
             raise ValueError(f"{encoder.n_components} stored components, metadata says {config['n_components']}")
         return encoder

@@ -1,5 +1,6 @@
 """Tests of encoder fitting, the map dataset, the fitting CLI and the adaptive selection rule."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -71,6 +72,19 @@ def test_pca_fitted_batch_by_batch_equals_svd_on_low_rank_data():
     assert_same_subspace_up_to_sign(encoder.components[0].numpy(), components)
     np.testing.assert_allclose(encoder.explained_variance_ratio[0], ratio, atol=1e-4)
     np.testing.assert_allclose(encoder.reconstruct(maps).numpy(), maps, atol=1e-4)
+
+
+def test_fitted_pca_scores_are_whitened_unless_told_otherwise():
+    maps = np.random.default_rng(2).random((120, 2, 16, 16), dtype=np.float32) ** 3
+    preset = resolve_preset("cpu", downsample_size=8, heldout_fraction=0.0, pca_batch_size=1000)
+    whitened = fit_pca(maps, preset=preset, n_components=9, progress=False)
+    raw = fit_pca(maps, preset=dataclasses.replace(preset, pca_whiten=False), n_components=9, progress=False)
+    scores = whitened.encode(maps).reshape(120, 2, 9)
+    np.testing.assert_allclose(scores.std(axis=0, ddof=1), 1.0, atol=1e-3)   # unit variance on the fit maps
+    raw_std = raw.encode(maps).reshape(120, 2, 9).std(axis=0, ddof=1)
+    assert raw.score_scale is None
+    np.testing.assert_allclose(whitened.score_scale.numpy(), raw_std, rtol=1e-3)  # the scale is the raw std
+    np.testing.assert_allclose(whitened.reconstruct(maps).numpy(), raw.reconstruct(maps).numpy(), atol=1e-5)
 
 
 # ---- autoencoders -----------------------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ class FitPreset:
     heldout_fraction: float = 0.1
     pca_components: int = 121
     pca_batch_size: int = 4096  # scaled down to the data when fewer maps are available
+    pca_whiten: bool = True  # unit-variance scores: unscaled ones made the actor collapse (docs/adr.md)
     ae_latent_dim: int = 64
     ae_epochs: int = 100
     ae_batch_size: int = 128
@@ -152,8 +153,15 @@ def fit_pca(maps: MapSource, *, preset: str | FitPreset = "cpu", n_components: i
                 writer.add_scalar(f"pca/explained_variance_ratio_ch{channel}", pca.explained_variance_ratio_.sum(),
                                   step)
     explained = np.stack([pca.explained_variance_ratio_ for pca in pcas])
+    score_scale = None
+    if preset.pca_whiten:
+        # A score's variance on the fit maps is its component's eigenvalue. The floor (1/1000 of the channel's
+        # largest std, and > 0) keeps a near-constant component from amplifying noise on new maps.
+        std = np.sqrt(np.maximum(np.stack([pca.explained_variance_ for pca in pcas]), 0.0))
+        score_scale = np.maximum(std, np.maximum(1e-3 * std.max(axis=1, keepdims=True), 1e-6))
     encoder = PCAEncoder(maps.shape[1:], np.stack([pca.components_ for pca in pcas]),
-                         np.stack([pca.mean_ for pca in pcas]), preset.downsample_size, explained)
+                         np.stack([pca.mean_ for pca in pcas]), preset.downsample_size, explained,
+                         score_scale=score_scale)
     heldout_mse = _mse(encoder.reconstruct(data[heldout_idx]), data[heldout_idx])
     encoder.fit_info = {**_fit_info(preset, seed, data_sha256, len(fit_idx), len(heldout_idx)),
                         "explained_variance_ratio_per_channel": explained.sum(axis=1).tolist(),
