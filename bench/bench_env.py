@@ -38,12 +38,12 @@ for package in ('uav_ipp_agent', 'uav_ipp_sim', 'uav_ipp_train'):
 
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
-
 from benchlib import write_report  # noqa: E402
-from uav_ipp_agent.mission import load_mission  # noqa: E402
-from uav_ipp_train.missions import BatchedMissions  # noqa: E402
 
-# The IROS 2023 reference code on this machine (../shared/mission-parameters.md, "Reference speed").
+from uav_ipp_agent.mission import load_mission  # noqa: E402
+from uav_ipp_sim.batched_world import BatchedMissions  # noqa: E402
+
+# The IROS 2023 reference code on this machine (docs/mission-parameters.md, "Reference speed").
 REFERENCE_TEAM_STEPS_PER_S = 7.4            # with ground-truth generation
 REFERENCE_TEAM_STEPS_PER_S_NO_TRUTH = 8.7   # without
 TARGET_BATCHED_TEAM_STEPS_PER_S = 2000.0     # issue 3

@@ -54,7 +54,7 @@ def proc_status_mib(field: str) -> float:
 
 def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: int, queue) -> None:
     """Spawned: build the default-preset trainer for one encoder, time `cycles` cycles after one warm-up."""
-    from uav_ipp_train.training import PRESETS, Trainer
+    from uav_ipp_train.learning.training import PRESETS, Trainer
 
     config = PRESETS['default'].replace(encoder=kind, encoder_path=encoder_path or '', threads=2)
     trainer = Trainer(config, run_dir, tensorboard=False)
@@ -93,7 +93,7 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
     from uav_ipp_agent.encoders import load_encoder
     from uav_ipp_agent.features import actor_planes
     from uav_ipp_agent.mission import load_mission
-    from uav_ipp_train.missions import BatchedMissions
+    from uav_ipp_sim.batched_world import BatchedMissions
 
     torch.set_num_threads(1)
     config = load_mission()

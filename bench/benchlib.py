@@ -5,8 +5,9 @@ import os
 import pathlib
 import platform
 import statistics
-import tempfile
 import time
+
+from uav_ipp_agent.atomic_files import atomic_write
 
 RESULTS_DIR = pathlib.Path(os.environ.get('UAV_IPP_BENCH_DIR', pathlib.Path(__file__).resolve().parents[1] / 'bench-results'))
 LIBRARIES = ['numpy', 'numba', 'torch', 'scikit-learn', 'opencv-python-headless', 'rclpy', 'ros-jazzy-rclpy',
@@ -46,10 +47,7 @@ def write_report(name: str, figures: dict) -> pathlib.Path:
     report = {'benchmark': name, 'time_utc': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),
               'machine': machine_info(), 'figures': figures}
     path = RESULTS_DIR / f'{name}.json'
-    with tempfile.NamedTemporaryFile('w', dir=RESULTS_DIR, delete=False, suffix='.tmp') as handle:
+    with atomic_write(path, 'w') as handle:
         json.dump(report, handle, indent=2, sort_keys=True)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(handle.name, path)
     print(f'bench: wrote {path}')
     return path

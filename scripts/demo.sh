@@ -4,14 +4,9 @@
 # a rosbag2 (mcap) of the run. Setup has already run (make).
 # Extra arguments go to the launcher, e.g. `bash scripts/demo.sh --planner lawnmower --set seed=3`.
 set -euo pipefail
-repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-cd "$repo"
-set +u
-# shellcheck disable=SC1091
-source scripts/env.sh
-set -u
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# shellcheck source=scripts/in_workspace.sh
+source "$(dirname "${BASH_SOURCE[0]}")/in_workspace.sh"
 # ROS_DOMAIN_ID: the caller's if set, else the launcher leases a free one (printed) for the run.
 mkdir -p runs
-exec python -m uav_ipp_train.mission_launcher --mission ros2_ws/src/uav_ipp_agent/config/mission.yaml --runs-dir runs --record \
+exec python -m uav_ipp_train.bringup.mission_cli --mission ros2_ws/src/uav_ipp_agent/config/mission.yaml --runs-dir runs --record \
     --planner coma "$@"

@@ -2,12 +2,8 @@
 # Run every benchmark under bench/ (bench_*.py). Each prints its figures and writes
 # bench-results/<name>.json with the machine's CPU count and library versions.
 set -euo pipefail
-repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-cd "$repo"
-set +u
-# shellcheck disable=SC1091
-source scripts/env.sh
-set -u
+# shellcheck source=scripts/in_workspace.sh
+source "$(dirname "${BASH_SOURCE[0]}")/in_workspace.sh"
 export UAV_IPP_TEST_DOMAIN_BASE=${UAV_IPP_TEST_DOMAIN_BASE:-90}
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$UAV_IPP_TEST_DOMAIN_BASE}
 status=0

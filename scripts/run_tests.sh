@@ -2,13 +2,8 @@
 # The project's test command (what `make test` and .ci/run execute after setup).
 # Every ROS process it starts stays on loopback, on a ROS_DOMAIN_ID chosen for this run.
 set -euo pipefail
-repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
-cd "$repo"
-set +u
-# shellcheck disable=SC1091
-source scripts/env.sh
-set -u
-export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# shellcheck source=scripts/in_workspace.sh
+source "$(dirname "${BASH_SOURCE[0]}")/in_workspace.sh"
 # Domain IDs 0..101 are safe on Linux; tests that start processes take further IDs from this base.
 export UAV_IPP_TEST_DOMAIN_BASE=${UAV_IPP_TEST_DOMAIN_BASE:-$(( (RANDOM % 8) * 10 + 10 ))}
 export ROS_DOMAIN_ID=$UAV_IPP_TEST_DOMAIN_BASE

@@ -22,7 +22,7 @@ def _loopback_only():
 def ros_domain_id():
     """A ROS_DOMAIN_ID for one test, leased machine-wide: no concurrent test (of this run or another
     run on the machine) or launcher run gets the same one while the test lasts."""
-    from uav_ipp_train.mission_launcher import lease_ros_domain
+    from uav_ipp_train.bringup.launcher import lease_ros_domain
     with lease_ros_domain(_base_domain() + next(_domain_offsets)) as domain:
         yield domain
 

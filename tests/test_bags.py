@@ -19,9 +19,9 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from uav_ipp_train.analyze_bag import main as analyze_main
-from uav_ipp_train.bag_io import BagReader, BagWriter, make_qos
-from uav_ipp_train.metrics import mission_metrics
+from uav_ipp_sim.metrics import mission_metrics
+from uav_ipp_train.data.analyze_cli import main as analyze_main
+from uav_ipp_train.data.bag_io import BagReader, BagWriter, make_qos
 
 HELPERS = pathlib.Path(__file__).parent / 'ros_processes'
 sys.path.insert(0, str(HELPERS))
@@ -253,7 +253,7 @@ def test_analyze_without_patches_fuses_agent_maps_and_reports_bad_input(tmp_path
 
 
 def test_unknown_types_and_unreadable_files_are_clear_errors(tmp_path):
-    from uav_ipp_train.bag_io import BagError, MessageTypes, UnknownMessageType
+    from uav_ipp_train.data.bag_io import BagError, MessageTypes, UnknownMessageType
     types = MessageTypes()
     with pytest.raises(UnknownMessageType, match="package 'no_such_pkg' is not installed"):
         types.definition('no_such_pkg/msg/Thing')

@@ -15,8 +15,14 @@ import numpy as np
 import pytest
 from ament_index_python.packages import get_package_prefix
 
-from uav_ipp_train.episode_dataset import (EpisodeAssembler, EpisodeDataset, episode_batch_arrays,
-                                           episodes_from_bag, read_episode, write_episode)
+from uav_ipp_train.data.episode_dataset import (
+    EpisodeAssembler,
+    EpisodeDataset,
+    episode_batch_arrays,
+    episodes_from_bag,
+    read_episode,
+    write_episode,
+)
 
 HELPERS = pathlib.Path(__file__).parent / 'ros_processes'
 BIN = pathlib.Path(get_package_prefix('uav_ipp_train')) / 'lib' / 'uav_ipp_train'
@@ -98,7 +104,7 @@ def test_collector_writes_episodes_atomically_and_the_reader_returns_them(tmp_pa
     same_episodes(from_bag, episodes)
     assert assembler.rejected_total == 3 and assembler.duplicates == 1
 
-    from uav_ipp_train.coma import EpisodeBatch
+    from uav_ipp_train.learning.coma import EpisodeBatch
     batch = EpisodeBatch(**episode_batch_arrays(episodes))
     assert batch.planes.shape == (2, 5, 4, 7, 11, 11) and batch.states.shape == (2, 5, 5, 11, 11)
     assert batch.n_samples == 2 * 5 * 4
@@ -179,11 +185,11 @@ def test_a_recorded_graph_mission_becomes_an_episode_and_a_report(tmp_path, ros_
     the episode the collector rebuilds equals what the agents decided on board and what the in-process
     env computes for the same actions, and `analyze` gives the sim's global map."""
     from uav_ipp_agent.mission import load_mission
-    from uav_ipp_train.metrics import mission_metrics
-    from uav_ipp_train.missions import BatchedMissions
+    from uav_ipp_sim.batched_world import BatchedMissions
+    from uav_ipp_sim.metrics import mission_metrics
 
     run = tmp_path / 'run'
-    launcher = subprocess.run([sys.executable, '-m', 'uav_ipp_train.mission_launcher', '--run-dir', str(run),
+    launcher = subprocess.run([sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run),
                                '--domain-id', ros_env['ROS_DOMAIN_ID'], '--record', '--set', 'budget=3',
                                '--timeout', '90', '--no-report'],
                               env=ros_env, capture_output=True, text=True, timeout=150)

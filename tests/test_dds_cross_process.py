@@ -8,7 +8,6 @@ import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy
-
 from uav_ipp_msgs.msg import CommsPacket
 
 HELPERS = pathlib.Path(__file__).parent / 'ros_processes'

@@ -10,14 +10,19 @@ from uav_ipp_agent.belief import quantize_increments
 from uav_ipp_agent.camera import CameraModel, likelihood_to_logodds
 from uav_ipp_agent.lattice import HOLD, Lattice
 from uav_ipp_agent.mission import MissionConfig, MissionConfigError
-from uav_ipp_agent.onboard import (DUPLICATE_PACKETS, FUSED_PACKETS, REJECTED_PACKETS, REJECTED_POSES,
-                                   RELAY_SENDER_ID, CellPatch, OnboardAgent, Rejected, TeamPacket, encode_patch,
-                                   make_decider, patch_update, snap_to_lattice)
+from uav_ipp_agent.onboard import OnboardAgent, make_decider, snap_to_lattice
+from uav_ipp_agent.packets import RELAY_SENDER_ID, CellPatch, TeamPacket, encode_patch, patch_update
+from uav_ipp_agent.rejections import DUPLICATE_PACKETS, FUSED_PACKETS, REJECTED_PACKETS, REJECTED_POSES, Rejected
 from uav_ipp_agent.ros_messages import packet_from_msg, packet_msg, time_msg
+from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.world import World
-from uav_ipp_train.mission_launcher import (GraphOptions, default_mission_file, mission_graph, node_command,
-                                            prepare_mission)
-from uav_ipp_train.missions import BatchedMissions
+from uav_ipp_train.bringup.launcher import (
+    GraphOptions,
+    default_mission_file,
+    mission_graph,
+    node_command,
+    prepare_mission,
+)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -201,7 +206,7 @@ def test_agent_node_never_touches_ground_truth():
 
 
 def test_launcher_refuses_timeouts_that_would_fail_healthy_agents(capsys):
-    from uav_ipp_train.mission_launcher import main
+    from uav_ipp_train.bringup.mission_cli import main
     assert main(['--goal-timeout', '1.0', '--comms-wait-timeout', '3.0']) == 2
     assert 'timeouts must satisfy' in capsys.readouterr().err
 
@@ -210,10 +215,11 @@ def test_ros_domain_leases_are_exclusive_across_processes():
     import subprocess
     import sys
     import time
-    from uav_ipp_train.mission_launcher import lease_ros_domain
+
+    from uav_ipp_train.bringup.launcher import lease_ros_domain
     with lease_ros_domain(37) as first:
         holder = subprocess.Popen([sys.executable, '-c', 'import sys, time\n'
-                                   'from uav_ipp_train.mission_launcher import lease_ros_domain\n'
+                                   'from uav_ipp_train.bringup.launcher import lease_ros_domain\n'
                                    f'with lease_ros_domain({first}) as d:\n'
                                    '    print(d, flush=True); time.sleep(30)'], stdout=subprocess.PIPE, text=True)
         try:

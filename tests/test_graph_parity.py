@@ -10,16 +10,16 @@ import numpy as np
 import pytest
 
 from uav_ipp_agent.mission import load_mission
-from uav_ipp_train.mission_launcher import default_mission_file, prepare_mission
-from uav_ipp_train.evaluation import make_team_policy
-from uav_ipp_train.missions import BatchedMissions
+from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_sim.team_policies import make_team_policy
+from uav_ipp_train.bringup.launcher import default_mission_file, prepare_mission
 
 SEED = 3  # the UAVs start within radio range: the parity covers fusing teammates' patches
 
 
 def run_graph(tmp_path, ros_env, planner, overrides, extra=()):
     run_dir = tmp_path / 'run'
-    command = [sys.executable, '-m', 'uav_ipp_train.mission_launcher', '--run-dir', str(run_dir), '--planner', planner,
+    command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir), '--planner', planner,
                '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *extra]
     for item in overrides:
         command += ['--set', item]
@@ -56,6 +56,7 @@ def run_in_process(config, planner, policy_path=''):
 def untrained_policy(tmp_path):
     """A real actor artifact with seeded random weights (planner:=coma through the real loading path)."""
     import torch
+
     from uav_ipp_agent.actor import ActorInputSpec, ActorNetwork, save_policy
     torch.manual_seed(0)
     return str(save_policy(tmp_path / 'policy.pt', ActorNetwork(ActorInputSpec())))

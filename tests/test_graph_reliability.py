@@ -14,14 +14,13 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent / 'ros_processes'))
 from graph_probe import INJECTED  # noqa: E402
-
 from uav_ipp_msgs.msg import AgentStatus, MissionState  # noqa: E402
 
 PROBE = pathlib.Path(__file__).parent / 'ros_processes' / 'graph_probe.py'
 
 
 def start_mission(run_dir, ros_env, overrides, *extra):
-    command = [sys.executable, '-m', 'uav_ipp_train.mission_launcher', '--run-dir', str(run_dir),
+    command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
                '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *extra]
     for item in overrides:
         command += ['--set', item]

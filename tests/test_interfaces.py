@@ -3,9 +3,8 @@ import pathlib
 import re
 
 import pytest
-from rclpy.serialization import deserialize_message, serialize_message
-
 from geometry_msgs.msg import Pose
+from rclpy.serialization import deserialize_message, serialize_message
 from uav_ipp_msgs.msg import AgentStatus, CommsPacket, MeasurementPatch, MissionState, Transition
 
 MSG_DIR = pathlib.Path(__file__).resolve().parents[1] / 'ros2_ws/src/uav_ipp_msgs/msg'

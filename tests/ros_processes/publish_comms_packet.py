@@ -4,7 +4,6 @@ import time
 
 import rclpy
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy
-
 from uav_ipp_msgs.msg import CommsPacket, MeasurementPatch
 
 

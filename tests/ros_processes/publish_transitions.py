@@ -15,11 +15,11 @@ import time
 import numpy as np
 import rclpy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from uav_ipp_msgs.msg import MissionState, Transition
 
 from uav_ipp_agent.mission import MissionConfig
-from uav_ipp_msgs.msg import MissionState, Transition
-from uav_ipp_train.evaluation import make_team_policy
-from uav_ipp_train.missions import BatchedMissions
+from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_sim.team_policies import make_team_policy
 
 BUDGET = 5
 

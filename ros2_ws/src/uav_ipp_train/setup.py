@@ -11,7 +11,6 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
     ],
     install_requires=['setuptools'],
@@ -22,18 +21,22 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'collect_maps = uav_ipp_train.collect_maps_cli:main',
-            'fit_encoder = uav_ipp_train.fit_encoder_cli:main',
-            'select_encoder = uav_ipp_train.select_encoder_cli:main',
-            'evaluate = uav_ipp_train.evaluate_cli:main',
-            'train = uav_ipp_train.train_cli:main',
-            'experiments = uav_ipp_train.experiments:main',
-            'train_offline = uav_ipp_train.train_offline_cli:main',
-            'record = uav_ipp_train.bag_recorder_node:main',
-            'play = uav_ipp_train.bag_player_node:main',
-            'analyze = uav_ipp_train.analyze_bag:main',
-            'collector = uav_ipp_train.collector_node:main',
-            'mission = uav_ipp_train.mission_launcher:main',
+            # learning/
+            'train = uav_ipp_train.learning.train_cli:main',
+            'evaluate = uav_ipp_train.learning.evaluate_cli:main',
+            'experiments = uav_ipp_train.learning.experiments_cli:main',
+            'train_offline = uav_ipp_train.learning.train_offline_cli:main',
+            # adr/
+            'collect_maps = uav_ipp_train.adr.collect_maps_cli:main',
+            'fit_encoder = uav_ipp_train.adr.fit_encoder_cli:main',
+            'select_encoder = uav_ipp_train.adr.select_encoder_cli:main',
+            # data/
+            'record = uav_ipp_train.data.bag_recorder_node:main',
+            'play = uav_ipp_train.data.bag_player_node:main',
+            'analyze = uav_ipp_train.data.analyze_cli:main',
+            'collector = uav_ipp_train.data.collector_node:main',
+            # bringup/
+            'mission = uav_ipp_train.bringup.mission_cli:main',
         ],
     },
 )

@@ -4,12 +4,25 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from uav_ipp_agent.belief import (
-    STAT_ENTROPY, STAT_PROBABILITY, STAT_WEIGHTED_ENTROPY, TOTAL_ENTROPY, TOTAL_INTEREST_ENTROPY,
-    TOTAL_WEIGHTED_ENTROPY, BeliefMap, BeliefStack, MeasurementPatch, PatchDeduplicator,
-    class_weights, entropy_bits, interest_weighted_entropy, logodds_tables, make_patch,
-    probability, table_grid)
+    STAT_ENTROPY,
+    STAT_PROBABILITY,
+    STAT_WEIGHTED_ENTROPY,
+    TOTAL_ENTROPY,
+    TOTAL_INTEREST_ENTROPY,
+    TOTAL_WEIGHTED_ENTROPY,
+    BeliefMap,
+    BeliefStack,
+    class_weights,
+    entropy_bits,
+    interest_weighted_entropy,
+    logodds_tables,
+    probability,
+    quantize_increments,
+    table_grid,
+)
 from uav_ipp_agent.camera import CameraModel, likelihood_to_logodds
 from uav_ipp_agent.mission import CameraConfig, MissionConfig
+from uav_ipp_agent.packets import CellPatch, encode_patch, fuse_patches, patch_problem
 
 # A small map keeps the property tests fast; geometry is the same code as at 493.
 SMALL = MissionConfig(area_size=20.0, grid_size=120, lattice_spacing=5.0)
@@ -176,56 +189,37 @@ def test_disjoint_updates_commute_exactly():
     np.testing.assert_array_equal(a.logodds, b.logodds)
 
 
-def test_patch_round_trip_and_quantization():
+def test_radio_patch_quantization_and_fusion():
+    """A patch carries the footprint's cells; fusing it equals the sender's own update up to the int8 step,
+    exactly for two-valued accuracy images."""
     rng = np.random.default_rng(5)
     fp = CAMERA.footprints([[5.0, 15.0, 15.0]])
     inc = rng.normal(0, 1.5, (P, P)).astype(np.float32)
-    patch = make_patch(2, 77, fp, inc)
-    wire = patch.to_bytes()
-    assert len(wire) < 4000  # 57 x 57 int8 + indices + header
-    decoded = MeasurementPatch.from_bytes(wire)
-    assert (decoded.sender, decoded.sequence, decoded.row0, decoded.col0) == (2, 77, fp.row0[0], fp.col0[0])
-    assert decoded.shape == (fp.n_rows[0], fp.n_cols[0])
+    codes, scale, _ = quantize_increments(inc)
+    patch = encode_patch(fp, codes, float(scale))
+    assert (patch.row0, patch.col0) == (fp.row0[0], fp.col0[0])
+    assert patch.codes.shape == (fp.n_rows[0], fp.n_cols[0]) and patch.codes.dtype == np.int8
     exact = inc[np.ix_(fp.pixel_rows[0, :fp.n_rows[0]], fp.pixel_cols[0, :fp.n_cols[0]])]
-    assert np.abs(decoded.dense() - exact).max() <= decoded.scale / 2 + 1e-7
-    # two-valued accuracy images are exact
+    assert np.abs(patch.codes * patch.scale - exact).max() <= patch.scale / 2 + 1e-7
     acc = likelihood_to_logodds(accuracy_image(rng, 0.75), CLIP)
-    np.testing.assert_array_equal(MeasurementPatch.from_bytes(make_patch(0, 0, fp, acc).to_bytes())
-                                  .pixel_logodds(), acc)
+    codes, scale, _ = quantize_increments(acc)
+    received, own = BeliefMap(SMALL), BeliefMap(SMALL)
+    assert fuse_patches(received.stack, 0, [encode_patch(fp, codes, float(scale))]) == 1
+    own.update(fp, np.where(acc > 0, 0.75, 0.25).astype(np.float32))
+    np.testing.assert_allclose(received.logodds, own.logodds, atol=1e-6)
+    assert received.total_entropy == pytest.approx(own.total_entropy, rel=1e-6)
 
 
-@pytest.mark.parametrize('mangle', [lambda b: b[:10], lambda b: b[:-1], lambda b: b'\x09' + b[1:]])
-def test_malformed_patch_is_refused(mangle):
-    fp = CAMERA.footprints([[5.0, 5.0, 5.0]])
-    wire = make_patch(0, 1, fp, np.ones((P, P), np.float32)).to_bytes()
-    with pytest.raises(ValueError, match='measurement patch'):
-        MeasurementPatch.from_bytes(mangle(wire))
-
-
-def test_fusing_the_same_patch_twice_equals_once():
-    rng = np.random.default_rng(6)
-    fp = CAMERA.footprints([[10.0, 10.0, 10.0]])
-    inc = likelihood_to_logodds(accuracy_image(rng, 0.75), CLIP)
-    wire = make_patch(1, 5, fp, inc).to_bytes()
-    once, twice, own = BeliefMap(SMALL), BeliefMap(SMALL), BeliefMap(SMALL)
-    assert once.fuse(MeasurementPatch.from_bytes(wire))
-    assert twice.fuse(MeasurementPatch.from_bytes(wire))
-    assert not twice.fuse(MeasurementPatch.from_bytes(wire))
-    np.testing.assert_array_equal(once.logodds, twice.logodds)
-    assert once.total_entropy == twice.total_entropy
-    own.update(fp, np.where(inc > 0, 0.75, 0.25).astype(np.float32))
-    np.testing.assert_allclose(once.logodds, own.logodds, atol=1e-6)
-    # a new sequence from the same sender is fused
-    assert twice.fuse(make_patch(1, 6, fp, inc))
-
-
-def test_deduplicator_is_bounded_and_refuses_stale_packets():
-    dedup = PatchDeduplicator(window=8)
-    assert all(dedup.accept(0, s) for s in range(100))
-    assert not dedup.accept(0, 99) and not dedup.accept(0, 50)  # duplicate / older than window
-    assert dedup.accept(0, 95) is False and dedup.accept(1, 50)  # other senders are independent
-    assert dedup.accept(0, 101) and dedup.accept(0, 100)  # late but inside the window
-    assert len(dedup._seen[0]) <= 2 * 8 + 1
+@pytest.mark.parametrize('patch, problem', [
+    (CellPatch(0, 0, np.zeros((300, 3), np.int8), 0.1), 'oversized'),
+    (CellPatch(SMALL.grid_size - 2, 0, np.zeros((5, 5), np.int8), 0.1), 'leaves'),
+    (CellPatch(-1, 0, np.zeros((5, 5), np.int8), 0.1), 'leaves'),
+    (CellPatch(0, 0, np.zeros((5, 5), np.int8), float('nan')), 'scale'),
+    (CellPatch(0, 0, np.zeros((5, 5), np.int8), -1.0), 'scale'),
+])
+def test_unfusable_patches_are_named(patch, problem):
+    assert problem in patch_problem(patch, SMALL.grid_size, max_side=100)
+    assert patch_problem(CellPatch(3, 4, np.zeros((5, 5), np.int8), 0.1), SMALL.grid_size, 100) == ''
 
 
 def test_interest_weighted_belief_map():

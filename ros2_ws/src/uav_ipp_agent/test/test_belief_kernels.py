@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from uav_ipp_agent import belief
-from uav_ipp_agent.belief import (TABLE_LIMIT, WEIGHT_LOGODDS_THRESHOLD, BeliefStack, class_weights,
-                                  group_by_map)
+from uav_ipp_agent.belief import TABLE_LIMIT, WEIGHT_LOGODDS_THRESHOLD, BeliefStack, class_weights, group_by_map
 from uav_ipp_agent.camera import CameraModel, likelihood_to_logodds
 from uav_ipp_agent.mission import BeliefConfig, MissionConfig
 

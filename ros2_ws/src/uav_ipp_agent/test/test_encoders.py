@@ -6,9 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from uav_ipp_agent.encoders import (AutoEncoderMapEncoder, ConvAutoEncoder, EncoderArtifactError,
-                                    InterpolationEncoder, PCAEncoder, area_resize, atomic_write, boundary_density,
-                                    load_encoder, read_artifact)
+from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.encoders import (
+    AutoEncoderMapEncoder,
+    ConvAutoEncoder,
+    EncoderArtifactError,
+    InterpolationEncoder,
+    PCAEncoder,
+    area_resize,
+    boundary_density,
+    load_encoder,
+    read_artifact,
+)
 
 torch.set_num_threads(1)
 INPUT_SHAPE = (3, 64, 64)
@@ -27,18 +36,18 @@ def make_pca(n_components=121, downsample_size=32, seed=0):
     return PCAEncoder(INPUT_SHAPE, components, rng.random((INPUT_SHAPE[0], n_features)), downsample_size)
 
 
-def make_ae(kind="ae", tied_weights=False, seed=0):
+def make_ae(kind='ae', tied_weights=False, seed=0):
     torch.manual_seed(seed)
     return AutoEncoderMapEncoder(kind, INPUT_SHAPE, ConvAutoEncoder(INPUT_SHAPE[0], 32, 64, tied_weights=tied_weights))
 
 
-ENCODER_FACTORIES = {"none": lambda: InterpolationEncoder(INPUT_SHAPE), "pca": make_pca, "ae": make_ae,
-                     "uae": lambda: make_ae("uae")}
-EXPECTED_OUTPUT = {"none": (3, 11, 11), "pca": (3, 11, 11), "ae": (64,), "uae": (64,)}
+ENCODER_FACTORIES = {'none': lambda: InterpolationEncoder(INPUT_SHAPE), 'pca': make_pca, 'ae': make_ae,
+                     'uae': lambda: make_ae('uae')}
+EXPECTED_OUTPUT = {'none': (3, 11, 11), 'pca': (3, 11, 11), 'ae': (64,), 'uae': (64,)}
 
 
 def test_area_resize_matches_cv2_inter_area():
-    cv2 = pytest.importorskip("cv2")
+    cv2 = pytest.importorskip('cv2')
     image = np.random.default_rng(1).random((493, 493), dtype=np.float32)
     for size in (11, 29, 32):
         expected = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
@@ -52,7 +61,7 @@ def test_area_resize_preserves_mean_and_constant_maps():
     assert abs(area_resize(noise, 11).mean() - noise.mean()) < 1e-5
 
 
-@pytest.mark.parametrize("kind", sorted(ENCODER_FACTORIES))
+@pytest.mark.parametrize('kind', sorted(ENCODER_FACTORIES))
 def test_shapes_types_and_determinism(kind):
     encoder = ENCODER_FACTORIES[kind]()
     maps = random_maps(5)
@@ -81,7 +90,7 @@ def test_pca_encode_is_projection_of_downsampled_centred_maps():
     encoder = make_pca(n_components=16, downsample_size=32)
     maps = random_maps(3)
     flat = area_resize(torch.from_numpy(maps), 32).flatten(2).numpy() - encoder.mean.numpy()
-    expected = np.einsum("bcd,ckd->bck", flat, encoder.components.numpy()).reshape(3, 3, 4, 4)
+    expected = np.einsum('bcd,ckd->bck', flat, encoder.components.numpy()).reshape(3, 3, 4, 4)
     np.testing.assert_allclose(encoder.encode(maps), expected, atol=1e-4)
     assert make_pca(n_components=10).output_shape == (3, 10)  # not a square: flat per channel
 
@@ -93,16 +102,16 @@ def test_whitened_pca_divides_scores_and_round_trips(tmp_path):
     maps = random_maps(4)
     expected = raw.encode(maps).reshape(4, INPUT_SHAPE[0], 121) / scale
     np.testing.assert_allclose(whitened.encode(maps).reshape(4, INPUT_SHAPE[0], 121), expected, rtol=1e-5, atol=1e-6)
-    loaded = load_encoder(whitened.save(tmp_path / "w.npz"))
+    loaded = load_encoder(whitened.save(tmp_path / 'w.npz'))
     np.testing.assert_array_equal(loaded.encode(maps), whitened.encode(maps))
-    assert loaded.metadata["config"]["whitened"] and not raw.metadata["config"]["whitened"]
-    np.testing.assert_array_equal(load_encoder(raw.save(tmp_path / "raw.npz")).encode(maps), raw.encode(maps))
-    with pytest.raises(ValueError, match="score_scale"):
+    assert loaded.metadata['config']['whitened'] and not raw.metadata['config']['whitened']
+    np.testing.assert_array_equal(load_encoder(raw.save(tmp_path / 'raw.npz')).encode(maps), raw.encode(maps))
+    with pytest.raises(ValueError, match='score_scale'):
         PCAEncoder(INPUT_SHAPE, raw.components.numpy(), raw.mean.numpy(), 32, score_scale=np.zeros_like(scale))
 
 
 def test_wrong_input_shape_is_refused_with_clear_message():
-    with pytest.raises(ValueError, match=r"expects maps of shape \(B, 3, 64, 64\)"):
+    with pytest.raises(ValueError, match=r'expects maps of shape \(B, 3, 64, 64\)'):
         InterpolationEncoder(INPUT_SHAPE).encode(np.zeros((2, 3, 32, 32), np.float32))
 
 
@@ -113,66 +122,66 @@ def test_tied_weights_share_encoder_weights():
     assert tied.network(torch.rand(2, 3, 32, 32)).shape == (2, 3, 32, 32)
 
 
-@pytest.mark.parametrize("kind", sorted(ENCODER_FACTORIES))
+@pytest.mark.parametrize('kind', sorted(ENCODER_FACTORIES))
 def test_save_load_roundtrip(kind, tmp_path):
     encoder = ENCODER_FACTORIES[kind]()
-    encoder.fit_info = {"data_sha256": "abc", "preset": "cpu", "heldout_recon_mse": 0.01}
-    path = encoder.save(tmp_path / f"{kind}.npz")
+    encoder.fit_info = {'data_sha256': 'abc', 'preset': 'cpu', 'heldout_recon_mse': 0.01}
+    path = encoder.save(tmp_path / f'{kind}.npz')
     loaded = load_encoder(path, expected_kind=kind, expected_input_shape=INPUT_SHAPE)
     maps = random_maps(2)
     np.testing.assert_array_equal(loaded.encode(maps), encoder.encode(maps))
     metadata, _ = read_artifact(path)
-    assert metadata["kind"] == kind and metadata["output_shape"] == list(EXPECTED_OUTPUT[kind])
-    assert metadata["fit"]["data_sha256"] == "abc" and "numpy" in metadata["library_versions"]
-    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    assert metadata['kind'] == kind and metadata['output_shape'] == list(EXPECTED_OUTPUT[kind])
+    assert metadata['fit']['data_sha256'] == 'abc' and 'numpy' in metadata['library_versions']
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith('.tmp')]
 
 
 def test_loader_refuses_wrong_kind_and_shape(tmp_path):
-    path = make_pca().save(tmp_path / "pca.npz")
+    path = make_pca().save(tmp_path / 'pca.npz')
     with pytest.raises(EncoderArtifactError, match="is a 'pca' encoder, expected 'ae'"):
-        load_encoder(path, expected_kind="ae")
-    with pytest.raises(EncoderArtifactError, match=r"takes maps of shape \(3, 64, 64\), expected \(3, 493, 493\)"):
+        load_encoder(path, expected_kind='ae')
+    with pytest.raises(EncoderArtifactError, match=r'takes maps of shape \(3, 64, 64\), expected \(3, 493, 493\)'):
         load_encoder(path, expected_input_shape=(3, 493, 493))
 
 
 def test_loader_refuses_corrupted_truncated_and_tampered_artifacts(tmp_path):
-    path = make_ae().save(tmp_path / "ae.npz")
+    path = make_ae().save(tmp_path / 'ae.npz')
     raw = path.read_bytes()
 
     flipped = bytearray(raw)
     flipped[len(raw) // 2] ^= 0xFF
-    (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
-    (tmp_path / "truncated.npz").write_bytes(raw[: len(raw) // 3])
-    for name in ("flipped.npz", "truncated.npz"):
-        with pytest.raises(EncoderArtifactError, match="corrupted"):
+    (tmp_path / 'flipped.npz').write_bytes(bytes(flipped))
+    (tmp_path / 'truncated.npz').write_bytes(raw[: len(raw) // 3])
+    for name in ('flipped.npz', 'truncated.npz'):
+        with pytest.raises(EncoderArtifactError, match='corrupted'):
             load_encoder(tmp_path / name)
 
     # A well-formed archive whose weights were changed after saving: caught by the recorded checksum.
     with np.load(path) as archive:
         arrays = {name: archive[name] for name in archive.files}
-    weight_name = next(name for name in arrays if name.startswith("w/"))
+    weight_name = next(name for name in arrays if name.startswith('w/'))
     arrays[weight_name] = arrays[weight_name] + 1.0
-    np.savez(tmp_path / "tampered.npz", **arrays)
-    with pytest.raises(EncoderArtifactError, match="do not match the checksum"):
-        load_encoder(tmp_path / "tampered.npz")
+    np.savez(tmp_path / 'tampered.npz', **arrays)
+    with pytest.raises(EncoderArtifactError, match='do not match the checksum'):
+        load_encoder(tmp_path / 'tampered.npz')
 
-    with zipfile.ZipFile(tmp_path / "plain.npz", "w") as archive:
-        archive.writestr("x.npy", b"not an encoder")
-    with pytest.raises(EncoderArtifactError, match="corrupted or not an encoder artifact"):
-        load_encoder(tmp_path / "plain.npz")
-    with pytest.raises(EncoderArtifactError, match="does not exist"):
-        load_encoder(tmp_path / "missing.npz")
+    with zipfile.ZipFile(tmp_path / 'plain.npz', 'w') as archive:
+        archive.writestr('x.npy', b'not an encoder')
+    with pytest.raises(EncoderArtifactError, match='corrupted or not an encoder artifact'):
+        load_encoder(tmp_path / 'plain.npz')
+    with pytest.raises(EncoderArtifactError, match='does not exist'):
+        load_encoder(tmp_path / 'missing.npz')
 
 
 def test_atomic_write_keeps_old_file_when_writer_fails(tmp_path):
-    path = tmp_path / "artifact.bin"
-    path.write_bytes(b"old")
+    path = tmp_path / 'artifact.bin'
+    path.write_bytes(b'old')
     with pytest.raises(RuntimeError):
         with atomic_write(path) as f:
-            f.write(b"partial")
-            raise RuntimeError("crash mid-write")
-    assert path.read_bytes() == b"old"
-    assert [p.name for p in tmp_path.iterdir()] == ["artifact.bin"]
+            f.write(b'partial')
+            raise RuntimeError('crash mid-write')
+    assert path.read_bytes() == b'old'
+    assert [p.name for p in tmp_path.iterdir()] == ['artifact.bin']
 
 
 def test_boundary_density():

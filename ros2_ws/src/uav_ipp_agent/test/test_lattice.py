@@ -4,8 +4,23 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from uav_ipp_agent.lattice import (
-    ACTION_DELTAS, DOWN, EAST, HOLD, NORTH, SOUTH, UP, WEST, Budget, Lattice, action_mask,
-    apply_action, bounds_mask, resolve_moves, sample_start_nodes, team_action_masks)
+    ACTION_DELTAS,
+    DOWN,
+    EAST,
+    HOLD,
+    NORTH,
+    SOUTH,
+    UP,
+    WEST,
+    Budget,
+    Lattice,
+    action_mask,
+    apply_action,
+    bounds_mask,
+    resolve_moves,
+    sample_start_nodes,
+    team_action_masks,
+)
 from uav_ipp_agent.mission import MissionConfig
 
 CONFIG = MissionConfig()

@@ -5,8 +5,13 @@ from uav_ipp_agent.belief import BeliefMap, entropy_bits
 from uav_ipp_agent.lattice import DOWN, UP, Lattice, resolve_moves, sample_start_nodes, team_action_masks
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_agent.planners import (
-    AgentView, GreedyInformationPlanner, LawnmowerPlanner, RandomPlanner, expected_gain_table,
-    make_planner)
+    AgentView,
+    GreedyInformationPlanner,
+    LawnmowerPlanner,
+    RandomPlanner,
+    expected_gain_table,
+    make_planner,
+)
 
 CONFIG = MissionConfig()
 LATTICE = Lattice.from_config(CONFIG)

@@ -37,7 +37,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .encoders import MapEncoder, atomic_write, library_versions, load_encoder
+from .atomic_files import atomic_write
+from .encoders import MapEncoder, library_versions, load_encoder
 from .features import ACTOR_PLANES, MAP_PLANES
 from .lattice import N_ACTIONS
 

@@ -30,22 +30,27 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Path
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy,
-                       qos_profile_sensor_data)
 from sensor_msgs.msg import CameraInfo, Image
 from uav_ipp_msgs.msg import AgentStatus, CommsPacket, MissionState
 
+from . import qos
 from .atomic_files import atomic_write
 from .mission import MissionConfigError
-from .onboard import COUNTERS, PLANNER_NAMES, OnboardAgent, PolicyLoadError, Rejected, make_decider
-from .ros_messages import (declare_mission, declare_parameters, occupancy_grid, packet_from_msg, packet_msg,
-                           pose_stamped, position_of, stamp_ns, time_msg)
+from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
+from .rejections import COUNTERS, Rejected
+from .ros_messages import (
+    declare_mission,
+    declare_parameters,
+    occupancy_grid,
+    packet_from_msg,
+    packet_msg,
+    pose_stamped,
+    position_of,
+    stamp_ns,
+    time_msg,
+)
 
-RELIABLE = QoSProfile(depth=50, reliability=QoSReliabilityPolicy.RELIABLE,
-                      durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
 LOG_BURST = 10  # rejection log lines per counter and second (all are counted)
-LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
-                     durability=QoSDurabilityPolicy.TRANSIENT_LOCAL, history=QoSHistoryPolicy.KEEP_LAST)
 
 PARAMETERS = (
     ('uav_id', 0, 'UAV index N (0-based; the node runs in namespace /uavN)'),
@@ -117,16 +122,16 @@ class AgentNode(Node):
         self._path = Path()
         self._path.header.frame_id = 'map'
 
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', RELIABLE)
-        self.comms_pub = self.create_publisher(CommsPacket, 'comms/out', RELIABLE)
-        self.map_pub = self.create_publisher(OccupancyGrid, 'map', LATCHED)
-        self.path_pub = self.create_publisher(Path, 'path', LATCHED)
-        self.status_pub = self.create_publisher(AgentStatus, 'status', LATCHED)  # late joiners see the state
-        self.create_subscription(Image, 'camera/image_raw', self.on_image, qos_profile_sensor_data)
-        self.create_subscription(CameraInfo, 'camera/camera_info', self.on_camera_info, qos_profile_sensor_data)
-        self.create_subscription(PoseStamped, 'pose', self.on_pose, qos_profile_sensor_data)
-        self.comms_sub = self.create_subscription(CommsPacket, 'comms/in', self.on_packet, RELIABLE)
-        self.create_subscription(MissionState, '/mission/state', self.on_mission_state, LATCHED)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', qos.COMMAND)
+        self.comms_pub = self.create_publisher(CommsPacket, 'comms/out', qos.COMMS)
+        self.map_pub = self.create_publisher(OccupancyGrid, 'map', qos.LATCHED)
+        self.path_pub = self.create_publisher(Path, 'path', qos.LATCHED)
+        self.status_pub = self.create_publisher(AgentStatus, 'status', qos.LATCHED)  # late joiners see the state
+        self.create_subscription(Image, 'camera/image_raw', self.on_image, qos.SENSOR)
+        self.create_subscription(CameraInfo, 'camera/camera_info', self.on_camera_info, qos.SENSOR)
+        self.create_subscription(PoseStamped, 'pose', self.on_pose, qos.SENSOR)
+        self.comms_sub = self.create_subscription(CommsPacket, 'comms/in', self.on_packet, qos.COMMS)
+        self.create_subscription(MissionState, '/mission/state', self.on_mission_state, qos.LATCHED)
         self.create_timer(0.05, self.on_tick)
         self.create_timer(float(p['status_period']), self.publish_status)
         self._camera_info_warned = False

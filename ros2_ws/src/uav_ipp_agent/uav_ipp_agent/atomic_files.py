@@ -1,6 +1,7 @@
 """Atomic file writes, free of torch and ROS: a crash leaves the old file or the new one, never a part.
 
-Shared by encoder / policy artifacts, datasets, and the agent and sim nodes' mission records.
+The one atomic-write helper of the project: encoder / policy artifacts, datasets, checkpoints, figures,
+reports, benchmark results, and the agent and sim nodes' mission records.
 """
 
 from __future__ import annotations
@@ -13,17 +14,18 @@ from typing import Any, Iterator
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[Any]:
+def atomic_write(path: str | os.PathLike, mode: str = 'wb', **open_kwargs) -> Iterator[Any]:
     """Open a temp file next to ``path``; on clean exit fsync it and ``os.replace`` it onto ``path``.
 
-    A crash at any point leaves either the old file or the new one, never a partial file.
+    A crash at any point leaves either the old file or the new one, never a partial file. `open_kwargs`
+    go to `open` (e.g. ``newline=''`` for csv).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
     try:
         os.fchmod(fd, 0o644)  # mkstemp creates 0600; artifacts and datasets are shared read-only files
-        with os.fdopen(fd, mode) as tmp_file:
+        with os.fdopen(fd, mode, **open_kwargs) as tmp_file:
             yield tmp_file
             tmp_file.flush()
             os.fsync(tmp_file.fileno())

@@ -21,16 +21,14 @@ log-odds steps: |error| < 5e-4 in p and in H bits); every total, pooled sum and 
 uses the same table, so incremental and recomputed values agree to float rounding. Updates of different
 maps run in parallel over numba's threads (`numba.set_num_threads`) with bit-identical results.
 
-Radio: `make_patch` turns one measurement into a `MeasurementPatch` (footprint origin, the per-row /
-per-column pixel index, int8-quantized per-pixel log-odds increments and their scale, ~3.6 kB for a
-57 x 57 camera); `BeliefMap.fuse` applies a teammate's patch once per (sender, sequence).
+Radio: `quantize_increments` is the int8 quantization of a measurement that teammates receive; the
+patch format and its fusion are `packets.py`.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import struct
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -188,7 +186,7 @@ def _prefetch_row(prefetch, row):
 
 
 @numba.njit(cache=True, inline='always')
-def _index(l, offset, inv_step):
+def table_index(l, offset, inv_step):
     """Nearest index of log-odds l in a table with this offset and step (see `LogoddsTables`)."""
     return np.int32((l + offset) * inv_step + np.float32(0.5))
 
@@ -196,7 +194,7 @@ def _index(l, offset, inv_step):
 @numba.njit(cache=True, inline='always')
 def _table_index(l):
     """Nearest index of log-odds l (|l| <= TABLE_LIMIT) in the kernels' table."""
-    return _index(l, _TABLE_OFFSET, _TABLE_INV_STEP)
+    return table_index(l, _TABLE_OFFSET, _TABLE_INV_STEP)
 
 
 @numba.njit(cache=True, inline='always')
@@ -578,11 +576,6 @@ class BeliefStack:
         """As `apply`, from likelihood images (n, P, P) in [0, 1] (0.5 = no information)."""
         self.apply(maps, footprints, likelihood_to_logodds(likelihood, self.clip), footprint_index)
 
-    def apply_patch(self, m: int, patch: 'MeasurementPatch'):
-        """Add a decoded teammate patch to map m (no de-duplication here; see BeliefMap.fuse)."""
-        fp, increments = patch.as_update()
-        self.apply(np.array([m]), fp, increments[None])
-
     # -- reading --
     def map_stat(self, m: int, stat: int) -> np.ndarray:
         """(H, W) float32 probability / entropy / weighted entropy (STAT_*) of map m."""
@@ -601,86 +594,7 @@ def interest_weighted_entropy(logodds: np.ndarray, interest: np.ndarray) -> floa
     return float(np.sum(interest.astype(np.float64) * entropy_bits(logodds)))
 
 
-# ---- radio patches ----------------------------------------------------------------------------
-
-_PATCH_HEADER = struct.Struct('<BIIiiHHHHf')
-_PATCH_VERSION = 1
-
-
-@dataclass(frozen=True)
-class MeasurementPatch:
-    """One measurement as sent to teammates: the footprint and int8 per-pixel log-odds increments.
-
-    Cell (row0 + i, col0 + j) receives ``increments[pixel_rows[i], pixel_cols[j]] * scale``.
-    """
-
-    sender: int
-    sequence: int
-    row0: int
-    col0: int
-    pixel_rows: np.ndarray  # (n_rows,) uint16
-    pixel_cols: np.ndarray  # (n_cols,) uint16
-    increments: np.ndarray  # (P, P) int8
-    scale: float
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(n_rows, n_cols) of map cells covered."""
-        return int(self.pixel_rows.shape[0]), int(self.pixel_cols.shape[0])
-
-    def pixel_logodds(self) -> np.ndarray:
-        """Dequantized (P, P) float32 increments."""
-        return self.increments.astype(np.float32) * np.float32(self.scale)
-
-    def as_update(self) -> tuple[Footprints, np.ndarray]:
-        """A one-entry `Footprints` and the (P, P) increments for `BeliefStack.apply`."""
-        n_r, n_c = self.shape
-        p = self.increments.shape[0]
-        max_len = max(n_r, n_c, 1)
-        rows = np.zeros((1, max_len), np.int32)
-        cols = np.zeros((1, max_len), np.int32)
-        rows[0, :n_r] = self.pixel_rows
-        cols[0, :n_c] = self.pixel_cols
-        fp = Footprints(np.array([self.row0], np.int32), np.array([self.col0], np.int32),
-                        np.array([n_r], np.int32), np.array([n_c], np.int32), rows, cols,
-                        np.full((1, p), -1, np.int32), np.full((1, p), -1, np.int32),
-                        np.zeros(1))
-        return fp, self.pixel_logodds()
-
-    def dense(self) -> np.ndarray:
-        """(n_rows, n_cols) float32 per-cell increments (for inspection and tests)."""
-        return self.pixel_logodds()[np.ix_(self.pixel_rows.astype(np.intp),
-                                           self.pixel_cols.astype(np.intp))]
-
-    def to_bytes(self) -> bytes:
-        """Compact wire form: header, uint16 pixel indices, int8 increments."""
-        n_r, n_c = self.shape
-        p_r, p_c = self.increments.shape
-        header = _PATCH_HEADER.pack(_PATCH_VERSION, self.sender, self.sequence, self.row0, self.col0,
-                                    n_r, n_c, p_r, p_c, self.scale)
-        return b''.join([header, self.pixel_rows.astype('<u2').tobytes(),
-                         self.pixel_cols.astype('<u2').tobytes(),
-                         self.increments.astype(np.int8).tobytes()])
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> 'MeasurementPatch':
-        """Inverse of `to_bytes`; raises ValueError on a malformed packet."""
-        if len(data) < _PATCH_HEADER.size:
-            raise ValueError('measurement patch: truncated header')
-        version, sender, seq, row0, col0, n_r, n_c, p_r, p_c, scale = _PATCH_HEADER.unpack_from(data)
-        if version != _PATCH_VERSION:
-            raise ValueError(f'measurement patch: unsupported version {version}')
-        expected = _PATCH_HEADER.size + 2 * (n_r + n_c) + p_r * p_c
-        if len(data) != expected:
-            raise ValueError(f'measurement patch: {len(data)} bytes, expected {expected}')
-        off = _PATCH_HEADER.size
-        rows = np.frombuffer(data, '<u2', n_r, off).astype(np.uint16)
-        cols = np.frombuffer(data, '<u2', n_c, off + 2 * n_r).astype(np.uint16)
-        inc = np.frombuffer(data, np.int8, p_r * p_c, off + 2 * (n_r + n_c)).reshape(p_r, p_c).copy()
-        if (n_r and rows.max() >= p_r) or (n_c and cols.max() >= p_c):
-            raise ValueError('measurement patch: pixel index outside the image')
-        return cls(sender, seq, row0, col0, rows, cols, inc, float(scale))
-
+# ---- radio quantization -------------------------------------------------------------------
 
 def quantize_increments(pixel_logodds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Radio quantization of measurements (..., P, P): (int8 codes, float32 scale (...), dequantized).
@@ -695,59 +609,16 @@ def quantize_increments(pixel_logodds) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return codes, scale, codes.astype(np.float32) * scale[..., None, None]
 
 
-def make_patch(sender: int, sequence: int, footprints: Footprints, pixel_logodds,
-               index: int = 0) -> MeasurementPatch:
-    """Quantize one measurement (footprint `index`, (P, P) log-odds increments) for the radio."""
-    codes, scale, _ = quantize_increments(pixel_logodds)
-    n_r, n_c = int(footprints.n_rows[index]), int(footprints.n_cols[index])
-    return MeasurementPatch(int(sender), int(sequence), int(footprints.row0[index]),
-                            int(footprints.col0[index]),
-                            footprints.pixel_rows[index, :n_r].astype(np.uint16),
-                            footprints.pixel_cols[index, :n_c].astype(np.uint16), codes, float(scale))
-
-
-class PatchDeduplicator:
-    """Bounded seen-set of (sender, sequence) so a duplicate patch is never fused twice.
-
-    Sequence numbers increase per sender. Per sender the last `window` sequences are remembered;
-    anything older than the window is refused (it cannot be told apart from a duplicate).
-    """
-
-    def __init__(self, window: int = 1024):
-        self.window = window
-        self._newest: dict[int, int] = {}
-        self._seen: dict[int, set[int]] = {}
-
-    def accept(self, sender: int, sequence: int) -> bool:
-        """True (and remember it) the first time (sender, sequence) is offered, else False."""
-        newest = self._newest.get(sender)
-        seen = self._seen.setdefault(sender, set())
-        if sequence in seen or (newest is not None and sequence <= newest - self.window):
-            return False
-        seen.add(sequence)
-        if newest is None or sequence > newest:
-            self._newest[sender] = newest = sequence
-            if len(seen) > 2 * self.window:
-                self._seen[sender] = {s for s in seen if s > newest - self.window}
-        return True
-
-    def reset(self):
-        self._newest.clear()
-        self._seen.clear()
-
-
 # ---- the single map the agent node keeps ------------------------------------------------------
 
 class BeliefMap:
-    """One UAV's belief: a one-map `BeliefStack` plus radio de-duplication."""
+    """One UAV's belief: a one-map `BeliefStack` with named views."""
 
-    def __init__(self, config: MissionConfig, pool_shape=(-1, -1), interest: np.ndarray | None = None,
-                 dedup_window: int = 1024):
+    def __init__(self, config: MissionConfig, pool_shape=(-1, -1), interest: np.ndarray | None = None):
         self.stack = BeliefStack(config, 1, pool_shape, n_interest_slots=1 if interest is not None else 0)
         if interest is not None:
             self.stack.set_interest(0, interest)
             self.stack.assign_interest(0, 0)
-        self.dedup = PatchDeduplicator(dedup_window)
 
     @property
     def logodds(self) -> np.ndarray:
@@ -773,20 +644,12 @@ class BeliefMap:
 
     def reset(self):
         self.stack.reset()
-        self.dedup.reset()
 
     def update(self, footprints: Footprints, likelihood, index: int = 0) -> np.ndarray:
         """Fuse an own measurement (likelihood image (P, P)); returns its log-odds increments."""
         inc = likelihood_to_logodds(likelihood, self.stack.clip)
         self.stack.apply(np.array([0]), footprints, inc[None], np.array([index]))
         return inc
-
-    def fuse(self, patch: MeasurementPatch) -> bool:
-        """Fuse a teammate's patch once per (sender, sequence); False if it was a duplicate."""
-        if not self.dedup.accept(patch.sender, patch.sequence):
-            return False
-        self.stack.apply_patch(0, patch)
-        return True
 
     def probability(self) -> np.ndarray:
         return self.stack.map_stat(0, STAT_PROBABILITY)

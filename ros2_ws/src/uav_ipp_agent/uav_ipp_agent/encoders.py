@@ -58,16 +58,16 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .atomic_files import atomic_write  # noqa: F401  (re-exported: artifacts, datasets and tests use it from here)
+from .atomic_files import atomic_write
 from .features import MAP_CHANNELS
 
 ARTIFACT_FORMAT_VERSION = 1
 PLANNING_GRID_SIZE = 11
 DEFAULT_DOWNSAMPLE_SIZE = 32
 DEFAULT_LATENT_DIM = 64
-ENCODER_KINDS = ("none", "pca", "ae", "uae")
-_METADATA_KEY = "__metadata__"
-_WEIGHT_PREFIX = "w/"
+ENCODER_KINDS = ('none', 'pca', 'ae', 'uae')
+_METADATA_KEY = '__metadata__'
+_WEIGHT_PREFIX = 'w/'
 
 
 class EncoderArtifactError(ValueError):
@@ -79,11 +79,11 @@ class EncoderArtifactError(ValueError):
 # --------------------------------------------------------------------------------------------------------------
 def library_versions() -> dict[str, str]:
     """Versions of the libraries an artifact's numbers depend on."""
-    versions = {"python": platform.python_version(), "numpy": np.__version__, "torch": torch.__version__}
+    versions = {'python': platform.python_version(), 'numpy': np.__version__, 'torch': torch.__version__}
     try:
         import sklearn  # only present on the training side
 
-        versions["sklearn"] = sklearn.__version__
+        versions['sklearn'] = sklearn.__version__
     except ImportError:
         pass
     return versions
@@ -93,7 +93,7 @@ def library_versions() -> dict[str, str]:
 def _area_matrix(n_in: int, n_out: int) -> torch.Tensor:
     """(n_out, n_in) matrix whose rows average the input cells overlapping each output cell (by overlap length)."""
     if not 0 < n_out <= n_in:
-        raise ValueError(f"area resampling only shrinks: cannot map {n_in} cells to {n_out}")
+        raise ValueError(f'area resampling only shrinks: cannot map {n_in} cells to {n_out}')
     scale = n_in / n_out
     starts = np.arange(n_out)[:, None] * scale
     cells = np.arange(n_in)[None, :]
@@ -144,7 +144,7 @@ class ConvAutoEncoder(nn.Module):
         super().__init__()
         reduction = 2 ** len(widths)
         if input_size % reduction:
-            raise ValueError(f"input_size {input_size} must be divisible by {reduction} for {len(widths)} convs")
+            raise ValueError(f'input_size {input_size} must be divisible by {reduction} for {len(widths)} convs')
         self.in_channels, self.input_size, self.latent_dim = in_channels, input_size, latent_dim
         self.widths, self.tied_weights = tuple(widths), tied_weights
         channels = (in_channels, *widths)
@@ -164,14 +164,14 @@ class ConvAutoEncoder(nn.Module):
         # mean-image plateau for many epochs (measured on synthetic belief maps).
         for module in self.modules():
             if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
-                nn.init.kaiming_normal_(module.weight, nonlinearity="relu")
+                nn.init.kaiming_normal_(module.weight, nonlinearity='relu')
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
 
     def config(self) -> dict[str, Any]:
         """Constructor arguments, for the artifact metadata."""
-        return {"in_channels": self.in_channels, "input_size": self.input_size, "latent_dim": self.latent_dim,
-                "widths": list(self.widths), "tied_weights": self.tied_weights}
+        return {'in_channels': self.in_channels, 'input_size': self.input_size, 'latent_dim': self.latent_dim,
+                'widths': list(self.widths), 'tied_weights': self.tied_weights}
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, C, S, S)`` maps in [0, 1] -> ``(B, latent_dim)`` in [-1, 1]."""
@@ -205,11 +205,11 @@ class ConvAutoEncoder(nn.Module):
 class MapEncoder(abc.ABC):
     """Map channels ``(B, C, H, W)`` in, fixed-shape features ``(B, *output_shape)`` out."""
 
-    kind: str = ""
+    kind: str = ''
 
     def __init__(self, input_shape: Sequence[int], fit_info: Mapping[str, Any] | None = None):
         if len(input_shape) != 3:
-            raise ValueError(f"input_shape must be (C, H, W), got {tuple(input_shape)}")
+            raise ValueError(f'input_shape must be (C, H, W), got {tuple(input_shape)}')
         self._input_shape = tuple(int(n) for n in input_shape)
         self.fit_info = dict(fit_info or {})
 
@@ -259,15 +259,15 @@ class MapEncoder(abc.ABC):
     @property
     def metadata(self) -> dict[str, Any]:
         """Everything but the weights: kind, shapes, config, fit info (data hash, preset, scores), versions."""
-        return {"format_version": ARTIFACT_FORMAT_VERSION, "kind": self.kind, "input_shape": list(self.input_shape),
-                "output_shape": list(self.output_shape), "config": self._config(), "fit": self.fit_info,
-                "library_versions": library_versions()}
+        return {'format_version': ARTIFACT_FORMAT_VERSION, 'kind': self.kind, 'input_shape': list(self.input_shape),
+                'output_shape': list(self.output_shape), 'config': self._config(), 'fit': self.fit_info,
+                'library_versions': library_versions()}
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write weights + metadata to ``path`` (``.npz``) atomically; returns the path."""
         weights = self._weights()
-        metadata = {**self.metadata, "weights_sha256": _weights_digest(weights),
-                    "saved_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        metadata = {**self.metadata, 'weights_sha256': _weights_digest(weights),
+                    'saved_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')}
         arrays = {_WEIGHT_PREFIX + name: array for name, array in weights.items()}
         arrays[_METADATA_KEY] = np.frombuffer(json.dumps(metadata, sort_keys=True).encode(), dtype=np.uint8)
         buffer = io.BytesIO()
@@ -280,7 +280,7 @@ class MapEncoder(abc.ABC):
 class InterpolationEncoder(MapEncoder):
     """``none``: area interpolation of every channel to the planning grid (the reference code's choice)."""
 
-    kind = "none"
+    kind = 'none'
 
     def __init__(self, input_shape: Sequence[int], grid_size: int = PLANNING_GRID_SIZE,
                  fit_info: Mapping[str, Any] | None = None):
@@ -295,14 +295,14 @@ class InterpolationEncoder(MapEncoder):
         return area_resize(maps, self.grid_size)
 
     def _config(self) -> dict[str, Any]:
-        return {"grid_size": self.grid_size}
+        return {'grid_size': self.grid_size}
 
     def _weights(self) -> dict[str, np.ndarray]:
         return {}
 
     @classmethod
     def _from_artifact(cls, metadata, weights):
-        return cls(metadata["input_shape"], metadata["config"]["grid_size"], metadata.get("fit"))
+        return cls(metadata['input_shape'], metadata['config']['grid_size'], metadata.get('fit'))
 
 
 class PCAEncoder(MapEncoder):
@@ -315,7 +315,7 @@ class PCAEncoder(MapEncoder):
     fixed scale). Raw scores span 20-40x between the first and the last components.
     """
 
-    kind = "pca"
+    kind = 'pca'
 
     def __init__(self, input_shape: Sequence[int], components: np.ndarray, mean: np.ndarray,
                  downsample_size: int = DEFAULT_DOWNSAMPLE_SIZE, explained_variance_ratio: np.ndarray | None = None,
@@ -326,9 +326,9 @@ class PCAEncoder(MapEncoder):
         components = np.ascontiguousarray(components, dtype=np.float32)
         mean = np.ascontiguousarray(mean, dtype=np.float32)
         if components.ndim != 3 or components.shape[0] != n_channels or components.shape[2] != n_features:
-            raise ValueError(f"components must be (C={n_channels}, K, D={n_features}), got {components.shape}")
+            raise ValueError(f'components must be (C={n_channels}, K, D={n_features}), got {components.shape}')
         if mean.shape != (n_channels, n_features):
-            raise ValueError(f"mean must be ({n_channels}, {n_features}), got {mean.shape}")
+            raise ValueError(f'mean must be ({n_channels}, {n_features}), got {mean.shape}')
         self.components = torch.from_numpy(components)
         self.mean = torch.from_numpy(mean)
         self.explained_variance_ratio = (None if explained_variance_ratio is None
@@ -337,7 +337,7 @@ class PCAEncoder(MapEncoder):
         if score_scale is not None:
             score_scale = np.ascontiguousarray(score_scale, dtype=np.float32)
             if score_scale.shape != components.shape[:2] or not np.all(np.isfinite(score_scale) & (score_scale > 0)):
-                raise ValueError(f"score_scale must be ({n_channels}, {components.shape[1]}) positive finite values")
+                raise ValueError(f'score_scale must be ({n_channels}, {components.shape[1]}) positive finite values')
             self.score_scale = torch.from_numpy(score_scale)
 
     @property
@@ -356,7 +356,7 @@ class PCAEncoder(MapEncoder):
 
     def _encode(self, maps: torch.Tensor) -> torch.Tensor:
         # (B, C, D) x (C, K, D) -> (B, C, K): one batched product, a (D x K) matmul per channel.
-        scores = torch.einsum("bcd,ckd->bck", self._flat_centred(maps), self.components)
+        scores = torch.einsum('bcd,ckd->bck', self._flat_centred(maps), self.components)
         if self.score_scale is not None:
             scores = scores / self.score_scale
         return scores.reshape(maps.shape[0], *self.output_shape)
@@ -365,30 +365,30 @@ class PCAEncoder(MapEncoder):
         """Project and back-project: ``(B, C, S, S)`` reconstruction at the downsampled resolution."""
         x = _to_float_tensor(maps)
         with torch.no_grad():
-            scores = torch.einsum("bcd,ckd->bck", self._flat_centred(x), self.components)
-            flat = torch.einsum("bck,ckd->bcd", scores, self.components) + self.mean
+            scores = torch.einsum('bcd,ckd->bck', self._flat_centred(x), self.components)
+            flat = torch.einsum('bck,ckd->bcd', scores, self.components) + self.mean
         return flat.view(x.shape[0], x.shape[1], self.downsample_size, self.downsample_size)
 
     def _config(self) -> dict[str, Any]:
-        return {"downsample_size": self.downsample_size, "n_components": self.n_components,
-                "whitened": self.score_scale is not None}
+        return {'downsample_size': self.downsample_size, 'n_components': self.n_components,
+                'whitened': self.score_scale is not None}
 
     def _weights(self) -> dict[str, np.ndarray]:
-        weights = {"components": self.components.numpy(), "mean": self.mean.numpy()}
+        weights = {'components': self.components.numpy(), 'mean': self.mean.numpy()}
         if self.explained_variance_ratio is not None:
-            weights["explained_variance_ratio"] = self.explained_variance_ratio
+            weights['explained_variance_ratio'] = self.explained_variance_ratio
         if self.score_scale is not None:
-            weights["score_scale"] = self.score_scale.numpy()
+            weights['score_scale'] = self.score_scale.numpy()
         return weights
 
     @classmethod
     def _from_artifact(cls, metadata, weights):
-        config = metadata["config"]
-        if config.get("whitened", False) != ("score_scale" in weights):
+        config = metadata['config']
+        if config.get('whitened', False) != ('score_scale' in weights):
             raise ValueError("pca artifact: 'whitened' in its metadata does not match its weights")
-        encoder = cls(metadata["input_shape"], weights["components"], weights["mean"], config["downsample_size"],
-                      weights.get("explained_variance_ratio"), metadata.get("fit"), weights.get("score_scale"))
-        if encoder.n_components != config["n_components"]:
+        encoder = cls(metadata['input_shape'], weights['components'], weights['mean'], config['downsample_size'],
+                      weights.get('explained_variance_ratio'), metadata.get('fit'), weights.get('score_scale'))
+        if encoder.n_components != config['n_components']:
             raise ValueError(f"{encoder.n_components} stored components, metadata says {config['n_components']}")
         return encoder
 
@@ -398,11 +398,11 @@ class AutoEncoderMapEncoder(MapEncoder):
 
     def __init__(self, kind: str, input_shape: Sequence[int], network: ConvAutoEncoder,
                  fit_info: Mapping[str, Any] | None = None):
-        if kind not in ("ae", "uae"):
+        if kind not in ('ae', 'uae'):
             raise ValueError(f"autoencoder kind must be 'ae' or 'uae', got {kind!r}")
         super().__init__(input_shape, fit_info)
         if network.in_channels != self.input_shape[0]:
-            raise ValueError(f"network takes {network.in_channels} channels, maps have {self.input_shape[0]}")
+            raise ValueError(f'network takes {network.in_channels} channels, maps have {self.input_shape[0]}')
         self.kind = kind
         self.network = network.eval()
 
@@ -424,20 +424,20 @@ class AutoEncoderMapEncoder(MapEncoder):
             return torch.sigmoid(self.network(area_resize(x, self.downsample_size)))
 
     def _config(self) -> dict[str, Any]:
-        return {"downsample_size": self.downsample_size, "network": self.network.config()}
+        return {'downsample_size': self.downsample_size, 'network': self.network.config()}
 
     def _weights(self) -> dict[str, np.ndarray]:
         return {name: tensor.detach().numpy() for name, tensor in self.network.state_dict().items()}
 
     @classmethod
     def _from_artifact(cls, metadata, weights):
-        network = ConvAutoEncoder(**metadata["config"]["network"])
+        network = ConvAutoEncoder(**metadata['config']['network'])
         network.load_state_dict({name: torch.from_numpy(array) for name, array in weights.items()})
-        return cls(metadata["kind"], metadata["input_shape"], network, metadata.get("fit"))
+        return cls(metadata['kind'], metadata['input_shape'], network, metadata.get('fit'))
 
 
 _ENCODER_CLASSES: dict[str, type[MapEncoder]] = {
-    "none": InterpolationEncoder, "pca": PCAEncoder, "ae": AutoEncoderMapEncoder, "uae": AutoEncoderMapEncoder}
+    'none': InterpolationEncoder, 'pca': PCAEncoder, 'ae': AutoEncoderMapEncoder, 'uae': AutoEncoderMapEncoder}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -447,7 +447,7 @@ def _weights_digest(weights: Mapping[str, np.ndarray]) -> str:
     digest = hashlib.sha256()
     for name in sorted(weights):
         array = np.ascontiguousarray(weights[name])
-        digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+        digest.update(f'{name}|{array.dtype.str}|{array.shape}|'.encode())
         digest.update(array.tobytes())
     return digest.hexdigest()
 
@@ -456,21 +456,21 @@ def read_artifact(path: str | os.PathLike) -> tuple[dict[str, Any], dict[str, np
     """Read and integrity-check an artifact: ``(metadata, weights)``; raises EncoderArtifactError."""
     path = Path(path)
     if not path.is_file():
-        raise EncoderArtifactError(f"encoder artifact {path} does not exist")
+        raise EncoderArtifactError(f'encoder artifact {path} does not exist')
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}  # reads every member: zip CRCs checked here
         metadata = json.loads(arrays.pop(_METADATA_KEY).tobytes().decode())
     except Exception as error:  # zip, CRC, JSON and missing-key errors all mean the same thing to a caller
-        raise EncoderArtifactError(f"encoder artifact {path} is corrupted or not an encoder artifact "
-                                   f"({type(error).__name__}: {error})") from error
+        raise EncoderArtifactError(f'encoder artifact {path} is corrupted or not an encoder artifact '
+                                   f'({type(error).__name__}: {error})') from error
     weights = {name[len(_WEIGHT_PREFIX):]: array for name, array in arrays.items() if name.startswith(_WEIGHT_PREFIX)}
-    if metadata.get("format_version") != ARTIFACT_FORMAT_VERSION:
+    if metadata.get('format_version') != ARTIFACT_FORMAT_VERSION:
         raise EncoderArtifactError(f"encoder artifact {path} has format version {metadata.get('format_version')}, "
                                    f"this code reads version {ARTIFACT_FORMAT_VERSION}")
-    if _weights_digest(weights) != metadata.get("weights_sha256"):
-        raise EncoderArtifactError(f"encoder artifact {path} is corrupted: its weights do not match the checksum "
-                                   "recorded when it was saved")
+    if _weights_digest(weights) != metadata.get('weights_sha256'):
+        raise EncoderArtifactError(f'encoder artifact {path} is corrupted: its weights do not match the checksum '
+                                   'recorded when it was saved')
     return metadata, weights
 
 
@@ -478,21 +478,21 @@ def load_encoder(path: str | os.PathLike, *, expected_kind: str | None = None,
                  expected_input_shape: Sequence[int] | None = None) -> MapEncoder:
     """Load an artifact saved by ``MapEncoder.save``, refusing one of the wrong kind or input shape."""
     metadata, weights = read_artifact(path)
-    kind = metadata.get("kind")
+    kind = metadata.get('kind')
     if kind not in _ENCODER_CLASSES:
-        raise EncoderArtifactError(f"encoder artifact {path} has unknown kind {kind!r} (known: {ENCODER_KINDS})")
+        raise EncoderArtifactError(f'encoder artifact {path} has unknown kind {kind!r} (known: {ENCODER_KINDS})')
     if expected_kind is not None and kind != expected_kind:
-        raise EncoderArtifactError(f"encoder artifact {path} is a {kind!r} encoder, expected {expected_kind!r}")
-    input_shape = tuple(metadata.get("input_shape", ()))
+        raise EncoderArtifactError(f'encoder artifact {path} is a {kind!r} encoder, expected {expected_kind!r}')
+    input_shape = tuple(metadata.get('input_shape', ()))
     if expected_input_shape is not None and input_shape != tuple(expected_input_shape):
-        raise EncoderArtifactError(f"encoder artifact {path} takes maps of shape {input_shape}, "
-                                   f"expected {tuple(expected_input_shape)}")
+        raise EncoderArtifactError(f'encoder artifact {path} takes maps of shape {input_shape}, '
+                                   f'expected {tuple(expected_input_shape)}')
     try:
         encoder = _ENCODER_CLASSES[kind]._from_artifact(metadata, weights)
     except (KeyError, ValueError, RuntimeError, TypeError) as error:
-        raise EncoderArtifactError(f"encoder artifact {path} has inconsistent contents "
-                                   f"({type(error).__name__}: {error})") from error
-    if tuple(metadata.get("output_shape", ())) != encoder.output_shape:
+        raise EncoderArtifactError(f'encoder artifact {path} has inconsistent contents '
+                                   f'({type(error).__name__}: {error})') from error
+    if tuple(metadata.get('output_shape', ())) != encoder.output_shape:
         raise EncoderArtifactError(f"encoder artifact {path} declares output shape {metadata.get('output_shape')} "
                                    f"but its weights give {encoder.output_shape}")
     return encoder
@@ -510,8 +510,8 @@ def load_map_encoder(path: str | os.PathLike, grid_size: int, *, expected_kind: 
     (``fit.channels``, set when fitted on a collected dataset) other than ``features.MAP_CHANNELS``.
     """
     encoder = load_encoder(path, expected_kind=expected_kind, expected_input_shape=map_encoder_input_shape(grid_size))
-    channels = encoder.fit_info.get("channels")
+    channels = encoder.fit_info.get('channels')
     if channels is not None and tuple(channels) != MAP_CHANNELS:
-        raise EncoderArtifactError(f"encoder artifact {path} was fitted on channels {tuple(channels)}, "
-                                   f"the actor feeds {MAP_CHANNELS}")
+        raise EncoderArtifactError(f'encoder artifact {path} was fitted on channels {tuple(channels)}, '
+                                   f'the actor feeds {MAP_CHANNELS}')
     return encoder

@@ -353,3 +353,24 @@ def _validate(c: MissionConfig):
              f'{s.image_threshold} is not in (0, 1]')
     if s.name == 'image':
         _require(bool(s.image_path), 'scenario.image_path', "required when scenario.name is 'image'")
+
+
+def apply_overrides(config: MissionConfig, overrides=()) -> MissionConfig:
+    """`config` with KEY=VALUE overrides (``budget=4``, ``scenario.image_path=t.png``; values parsed as
+    YAML), validated again; MissionConfigError names an unknown key or a bad value."""
+    data = config.to_dict()
+    for text in overrides:
+        if '=' not in text:
+            raise MissionConfigError(f'--set {text!r}: expected KEY=VALUE (e.g. budget=4, scenario.name=corner)')
+        key, value = text.split('=', 1)
+        key = key.strip().removeprefix('mission.')
+        node = data
+        parts = key.split('.')
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise MissionConfigError(f'{key}: unknown mission key')
+            node = node[part]
+        if parts[-1] not in node:
+            raise MissionConfigError(f'{key}: unknown mission key')
+        node[parts[-1]] = yaml.safe_load(value)
+    return load_mission(data)

@@ -1,6 +1,6 @@
 """What one UAV does every mission step, free of ROS: the core of the agent node.
 
-The in-process env (uav_ipp_train.missions.BatchedMissions) is the reference this must match: for
+The in-process env (uav_ipp_sim.batched_world.BatchedMissions) is the reference this must match: for
 the same seed, planner and a loss-free radio, an `OnboardAgent` fed by the ROS graph ends with the
 same trajectory and a bit-identical belief map (tests/test_graph_parity.py). Step t on board UAV i:
 
@@ -19,10 +19,8 @@ same trajectory and a bit-identical belief map (tests/test_graph_parity.py). Ste
    action mask (bounds, teammates heard this step), the features and the planner or actor give the
    action and the goal node. At step `budget` there is nothing left to decide: the agent is done.
 
-Radio packets carry dense per-cell patches (uav_ipp_msgs/MeasurementPatch): the int8 codes and
-scale of `belief.quantize_increments`, expanded to the footprint's cells, so a receiver adds
-``codes * scale`` to a rectangle of its map without knowing the sender's camera; the values are the
-ones the env fuses for a teammate's measurement.
+Radio packets and their fusion are `packets.py` (one format for the agent, bag analysis and
+transition rebuilding).
 """
 from __future__ import annotations
 
@@ -35,58 +33,28 @@ from typing import Callable, Mapping
 import numpy as np
 
 from .belief import STAT_PROBABILITY, TOTAL_ENTROPY, BeliefMap, quantize_increments
-from .camera import CameraModel, Footprints
+from .camera import CameraModel
 from .features import PlanningGrid, actor_planes, map_channels
 from .lattice import ACTION_DELTAS, Lattice, action_mask, apply_action
 from .mission import MissionConfig
+from .packets import RELAY_SENDER_ID, TeamPacket, encode_patch, fuse_patches, patch_problem
 from .planners import AgentView, make_planner
+from .rejections import (
+    COUNTERS,
+    DUPLICATE_PACKETS,
+    FUSED_PACKETS,
+    REJECTED_IMAGES,
+    REJECTED_PACKETS,
+    REJECTED_POSES,
+    Rejected,
+)
 
-RELAY_SENDER_ID = 0xFFFF        # sender_id of the relay's round-end marker (no UAV has this id)
 PLANNER_NAMES = ('greedy', 'lawnmower', 'random', 'coma')
 _PLANNER_STREAM = 0x706C616E    # 'plan': spawn_key of the random planner's stream
-
-REJECTED_IMAGES, REJECTED_POSES, REJECTED_PACKETS = 'rejected_images', 'rejected_poses', 'rejected_packets'
-FUSED_PACKETS, DUPLICATE_PACKETS = 'fused_packets', 'duplicate_packets'
-COUNTERS = (REJECTED_IMAGES, REJECTED_POSES, REJECTED_PACKETS, FUSED_PACKETS, DUPLICATE_PACKETS)
-
-
-class Rejected(ValueError):
-    """An input the agent refuses; `counter` names the AgentStatus counter it was charged to."""
-
-    def __init__(self, counter: str, message: str):
-        super().__init__(message)
-        self.counter = counter
 
 
 class PolicyLoadError(RuntimeError):
     """planner:=coma cannot run: the policy or encoder artifact is missing, corrupt or mismatching."""
-
-
-@dataclass(frozen=True)
-class CellPatch:
-    """One measurement on the radio: cells [row0 : row0 + rows, col0 : col0 + cols] receive
-    ``codes * scale`` log-odds (codes (rows, cols) int8)."""
-
-    row0: int
-    col0: int
-    codes: np.ndarray
-    scale: float
-
-    @property
-    def n_bytes(self) -> int:
-        return int(self.codes.size)
-
-
-@dataclass(frozen=True)
-class TeamPacket:
-    """What a UAV tells its teammates about step `step` (uav_ipp_msgs/CommsPacket without ROS)."""
-
-    sender: int
-    sequence: int
-    step: int
-    position: np.ndarray            # (3,) sender pose in `map` (m)
-    remaining: int
-    patches: tuple[CellPatch, ...] = ()
 
 
 @dataclass
@@ -188,29 +156,6 @@ def snap_to_lattice(lattice: Lattice, position, area_size: float, tolerance: flo
         raise Rejected(REJECTED_POSES, f'pose {p.tolist()} is {error:.2f} m from the nearest lattice node '
                                        f'(tolerance {tolerance:g} m)')
     return node
-
-
-def encode_patch(footprints: Footprints, codes: np.ndarray, scale: float, index: int = 0) -> CellPatch:
-    """The dense radio patch of one quantized measurement (codes (P, P) int8) under footprint `index`."""
-    n_r, n_c = int(footprints.n_rows[index]), int(footprints.n_cols[index])
-    rows = footprints.pixel_rows[index, :n_r]
-    cols = footprints.pixel_cols[index, :n_c]
-    return CellPatch(int(footprints.row0[index]), int(footprints.col0[index]),
-                     np.ascontiguousarray(codes[np.ix_(rows, cols)], dtype=np.int8), float(scale))
-
-
-def patch_update(patch: CellPatch) -> tuple[Footprints, np.ndarray]:
-    """A one-entry Footprints and (rows, cols) float32 increments for `BeliefStack.apply`."""
-    n_r, n_c = patch.codes.shape
-    length = max(n_r, n_c, 1)
-    rows = np.zeros((1, length), np.int32)  # cell i of the patch is "pixel" i; padding stays 0
-    cols = np.zeros((1, length), np.int32)
-    rows[0, :n_r] = np.arange(n_r)
-    cols[0, :n_c] = np.arange(n_c)
-    fp = Footprints(np.array([patch.row0], np.int32), np.array([patch.col0], np.int32),
-                    np.array([n_r], np.int32), np.array([n_c], np.int32), rows, cols,
-                    np.full((1, 1), -1, np.int32), np.full((1, 1), -1, np.int32), np.zeros(1))
-    return fp, patch.codes.astype(np.float32) * np.float32(patch.scale)
 
 
 class OnboardAgent:
@@ -354,17 +299,10 @@ class OnboardAgent:
         if len(packet.patches) > self.max_patches:
             self._reject(REJECTED_PACKETS, f'oversized packet from {packet.sender}: {len(packet.patches)} patches '
                                            f'(at most {self.max_patches})')
-        g = self.config.grid_size
         for patch in packet.patches:
-            rows, cols = patch.codes.shape
-            if rows > self.max_patch_side or cols > self.max_patch_side:
-                self._reject(REJECTED_PACKETS, f'oversized patch from {packet.sender}: {rows}x{cols} cells '
-                                               f'(a footprint has at most {self.max_patch_side})')
-            if patch.row0 < 0 or patch.col0 < 0 or patch.row0 + rows > g or patch.col0 + cols > g:
-                self._reject(REJECTED_PACKETS, f'patch from {packet.sender} at ({patch.row0}, {patch.col0}) '
-                                               f'size {rows}x{cols} leaves the {g}x{g} map')
-            if not math.isfinite(patch.scale) or patch.scale < 0:
-                self._reject(REJECTED_PACKETS, f'patch from {packet.sender} has scale {patch.scale}')
+            problem = patch_problem(patch, self.config.grid_size, self.max_patch_side)
+            if problem:
+                self._reject(REJECTED_PACKETS, f'{problem} (from {packet.sender})')
         position = np.asarray(packet.position, dtype=np.float64)
         try:
             snap_to_lattice(self.lattice, position, self.config.area_size, self.lattice_tolerance)
@@ -396,9 +334,7 @@ class OnboardAgent:
         heard: dict[int, TeamPacket] = {}
         for key in sorted(packets):
             packet = packets[key]
-            for patch in packet.patches:
-                fp, increments = patch_update(patch)
-                self.belief.stack.apply(np.array([0]), fp, increments[None])
+            fuse_patches(self.belief.stack, 0, packet.patches)
             self.counts[FUSED_PACKETS] += 1
             heard[packet.sender] = packet
         self._recent_keys[self.step] = set(packets)

@@ -23,7 +23,7 @@ from typing import Mapping, Protocol
 import numba
 import numpy as np
 
-from .belief import _index, class_weights, entropy_bits, logodds_tables, probability, table_grid
+from .belief import class_weights, entropy_bits, logodds_tables, probability, table_grid, table_index
 from .camera import CameraModel, logit
 from .lattice import ACTION_DELTAS, DOWN, EAST, NORTH, SOUTH, UP, WEST, Lattice
 from .mission import MissionConfig
@@ -159,7 +159,7 @@ def _footprint_gain(logodds, gain, offset, inv_step, row0, row1, col0, col1, exc
                     skip = True
                     break
             if not skip:
-                total += gain[_index(logodds[r, c], offset, inv_step)]
+                total += gain[table_index(logodds[r, c], offset, inv_step)]
     return total
 
 

@@ -25,7 +25,8 @@ from sensor_msgs.msg import CameraInfo, Image
 from uav_ipp_msgs.msg import CommsPacket, MeasurementPatch
 
 from .mission import MissionConfig, load_mission
-from .onboard import REJECTED_PACKETS, RELAY_SENDER_ID, CellPatch, Rejected, TeamPacket
+from .packets import RELAY_SENDER_ID, CellPatch, TeamPacket
+from .rejections import REJECTED_PACKETS, Rejected
 
 IMAGE_ENCODING = '32FC1'
 MAP_FRAME = 'map'

@@ -28,21 +28,16 @@ import rclpy
 from geometry_msgs.msg import PoseArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from uav_ipp_msgs.msg import CommsPacket, MissionState
 
+from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
 
 from .comms_model import CommsModel
 from .world import mission_rngs, relay_drop_rng
-
-RELIABLE = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE,
-                      durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
-LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
-                     durability=QoSDurabilityPolicy.TRANSIENT_LOCAL, history=QoSHistoryPolicy.KEEP_LAST)
 
 PARAMETERS = (
     ('drop_probability', 0.0, 'probability that one (sender, receiver) delivery is lost, on top of the range model'),
@@ -90,12 +85,12 @@ class CommsRelayNode(Node):
         self.packet_bytes: list[int] = []
         self.step_bytes: dict[int, int] = {}
         self.record_written = False
-        self.in_pubs = [self.create_publisher(CommsPacket, f'uav{i}/comms/in', RELIABLE) for i in range(n)]
+        self.in_pubs = [self.create_publisher(CommsPacket, f'uav{i}/comms/in', qos.COMMS) for i in range(n)]
         for i in range(n):
             self.create_subscription(CommsPacket, f'uav{i}/comms/out', lambda data, i=i: self.on_packet(i, data),
-                                     RELIABLE, raw=True)
-        self.create_subscription(MissionState, 'mission/state', self.on_state, LATCHED)
-        self.create_subscription(PoseArray, 'ground_truth/poses', self.on_poses, LATCHED)
+                                     qos.COMMS, raw=True)
+        self.create_subscription(MissionState, 'mission/state', self.on_state, qos.LATCHED)
+        self.create_subscription(PoseArray, 'ground_truth/poses', self.on_poses, qos.LATCHED)
         self.create_timer(0.02, self.on_tick)
         self.get_logger().info(f'relaying {n} UAVs: range {self.mission.comms.range:g} m, link failure '
                                f'{self.mission.comms.failure_rate:g}, drop {self.drop_probability:g}, '

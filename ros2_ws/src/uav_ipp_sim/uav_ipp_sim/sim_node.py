@@ -30,23 +30,28 @@ from geometry_msgs.msg import PoseArray, PoseStamped
 from nav_msgs.msg import OccupancyGrid
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from uav_ipp_msgs.msg import AgentStatus, MissionState
 
+from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.lattice import HOLD
 from uav_ipp_agent.mission import MissionConfigError
-from uav_ipp_agent.ros_messages import (camera_info_msg, declare_mission, declare_parameters, image_msg,
-                                        occupancy_grid, pose, pose_stamped, position_of, stamp_ns, time_msg)
+from uav_ipp_agent.ros_messages import (
+    camera_info_msg,
+    declare_mission,
+    declare_parameters,
+    image_msg,
+    occupancy_grid,
+    pose,
+    pose_stamped,
+    position_of,
+    stamp_ns,
+    time_msg,
+)
 
 from .world import World
-
-RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE,
-                      durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
-LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
-                     durability=QoSDurabilityPolicy.TRANSIENT_LOCAL, history=QoSHistoryPolicy.KEEP_LAST)
 
 PARAMETERS = (
     ('goal_timeout', 5.0, 's (wall) a live UAV has to answer a step with its goal_pose before it is marked failed'),
@@ -95,21 +100,20 @@ class SimNode(Node):
         self.wall_start = self.wall_end = float('nan')
         self.record_written = False
 
-        self.clock_pub = self.create_publisher(Clock, '/clock', RELIABLE)
-        self.state_pub = self.create_publisher(MissionState, 'mission/state', LATCHED)
-        self.truth_pub = self.create_publisher(OccupancyGrid, 'ground_truth/map', LATCHED)
-        self.interest_pub = self.create_publisher(OccupancyGrid, 'ground_truth/interest', LATCHED)
-        self.poses_pub = self.create_publisher(PoseArray, 'ground_truth/poses', LATCHED)
+        self.clock_pub = self.create_publisher(Clock, '/clock', qos.CLOCK)
+        self.state_pub = self.create_publisher(MissionState, 'mission/state', qos.LATCHED)
+        self.truth_pub = self.create_publisher(OccupancyGrid, 'ground_truth/map', qos.LATCHED)
+        self.interest_pub = self.create_publisher(OccupancyGrid, 'ground_truth/interest', qos.LATCHED)
+        self.poses_pub = self.create_publisher(PoseArray, 'ground_truth/poses', qos.LATCHED)
         self.image_pubs, self.info_pubs, self.pose_pubs, self.goal_subs = [], [], [], []
         for i in range(n):
-            self.image_pubs.append(self.create_publisher(Image, f'uav{i}/camera/image_raw', RELIABLE))
-            self.info_pubs.append(self.create_publisher(CameraInfo, f'uav{i}/camera/camera_info', RELIABLE))
-            self.pose_pubs.append(self.create_publisher(PoseStamped, f'uav{i}/pose', RELIABLE))
+            self.image_pubs.append(self.create_publisher(Image, f'uav{i}/camera/image_raw', qos.SENSOR_RELIABLE))
+            self.info_pubs.append(self.create_publisher(CameraInfo, f'uav{i}/camera/camera_info', qos.SENSOR_RELIABLE))
+            self.pose_pubs.append(self.create_publisher(PoseStamped, f'uav{i}/pose', qos.SENSOR_RELIABLE))
             self.goal_subs.append(self.create_subscription(
-                PoseStamped, f'uav{i}/goal_pose', lambda msg, i=i: self.on_goal(i, msg), RELIABLE))
+                PoseStamped, f'uav{i}/goal_pose', lambda msg, i=i: self.on_goal(i, msg), qos.COMMAND))
             self.create_subscription(AgentStatus, f'uav{i}/status', lambda msg, i=i: self.on_status(i, msg),
-                                     QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE,
-                                                durability=QoSDurabilityPolicy.TRANSIENT_LOCAL))
+                                     qos.STATUS_WATCH)
         self.truth_pub.publish(occupancy_grid(self.world.truth.astype(np.float32), self.mission, time_msg(0)))
         self.interest_pub.publish(occupancy_grid(self.world.interest, self.mission, time_msg(0)))
         self.publish_state(MissionState.PHASE_WAITING)

@@ -215,6 +215,11 @@ SCENARIOS: dict[str, Callable[[MissionConfig, np.random.Generator], Terrain]] = 
     'image': _image,
 }
 assert set(SCENARIOS) == set(SCENARIO_NAMES), 'terrain registry out of sync with mission.SCENARIO_NAMES'
+# The paper's three evaluation scenarios: the default of training, evaluation and the experiments.
+PAPER_SCENARIOS = ('strip', 'corner', 'middle_strip')
+# Scenarios drawn from the seed alone ('image' needs scenario.image_path): the default of map collection.
+GENERATED_SCENARIOS = ('strip', 'corner', 'middle_strip', 'random_field')
+assert set(PAPER_SCENARIOS) <= set(GENERATED_SCENARIOS) <= set(SCENARIOS)
 
 
 def make_terrain(config: MissionConfig, rng: np.random.Generator) -> Terrain:

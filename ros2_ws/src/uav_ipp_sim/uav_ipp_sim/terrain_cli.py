@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import pathlib
 import sys
-import tempfile
 
 import cv2
 import numpy as np
 
+from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 
 from .terrain import SCENARIOS, make_terrain
@@ -42,9 +41,8 @@ def main(argv=None) -> int:
     if not ok:
         print('render_terrain: PNG encoding failed', file=sys.stderr)
         return 1
-    with tempfile.NamedTemporaryFile(dir=out.parent, suffix='.png', delete=False) as handle:
+    with atomic_write(out) as handle:
         handle.write(encoded.tobytes())
-    os.replace(handle.name, out)
     share = float(terrain.target.mean())
     print(f'render_terrain: {config.scenario.name} seed {args.seed}: target share {share:.3f} -> {out}')
     return 0

@@ -2,7 +2,7 @@
 motion, the fused global map and the mission record. Free of ROS (the sim node is a thin adapter).
 
 The per-mission random streams (`mission_rngs`) live here so that the in-process env
-(uav_ipp_train.missions) and the sim node draw the same terrain, start nodes, sensor noise and link
+(uav_ipp_sim.batched_world) and the sim node draw the same terrain, start nodes, sensor noise and link
 failures from the same seed. A `World` step is the same as a `BatchedMissions` step while no UAV has
 failed:
 
@@ -19,9 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from uav_ipp_agent.belief import TOTAL_INTEREST_ENTROPY, TOTAL_WEIGHTED_ENTROPY, BeliefStack
-from uav_ipp_agent.camera import CameraModel, likelihood_to_logodds
-from uav_ipp_agent.lattice import (HOLD, Lattice, bounds_mask, candidate_nodes, resolve_moves,
-                                   sample_start_nodes)
+from uav_ipp_agent.camera import CameraModel
+from uav_ipp_agent.lattice import HOLD, Lattice, bounds_mask, candidate_nodes, resolve_moves, sample_start_nodes
 from uav_ipp_agent.mission import MissionConfig
 
 from .sensor import CameraSensor
@@ -29,6 +28,13 @@ from .terrain import make_terrain
 
 # spawn_key of the relay's packet-drop stream: beyond mission_rngs' four children, so independent of them.
 _RELAY_DROP_STREAM = 100
+# Evaluation missions' seeds start here, far from the seeds training and map collection draw.
+HELD_OUT_SEED_BASE = 10_000_000
+
+
+def held_out_seeds(n_missions: int, base: int = HELD_OUT_SEED_BASE) -> list[int]:
+    """The evaluation missions' seeds: base, base + 1, ... (the same for every planner and policy)."""
+    return [base + i for i in range(n_missions)]
 
 
 def mission_rngs(seed: int) -> dict:
@@ -149,8 +155,7 @@ class World:
             footprints = self.camera.footprints(poses)
             likelihood = self.sensor.measure(self.truth, footprints, self.camera.accuracy(poses[:, 2]),
                                              self.rngs['sensor'])
-            increments = likelihood_to_logodds(likelihood, self.global_map.clip)
-            self.global_map.apply(np.zeros(agents.size, dtype=np.int64), footprints, increments)
+            self.global_map.apply_likelihood(np.zeros(agents.size, dtype=np.int64), footprints, likelihood)
             for r0, r1, c0, c1 in footprints.bounds:
                 self.seen[r0:r1, c0:c1] = True
             images = {int(a): likelihood[k] for k, a in enumerate(agents)}

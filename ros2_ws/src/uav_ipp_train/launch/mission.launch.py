@@ -1,9 +1,9 @@
 """One simulated mission as a ROS 2 graph, for full ROS 2 installs (`ros2 launch uav_ipp_train mission.launch.py`).
 
-The same graph as the `mission` launcher (uav_ipp_train.mission_launcher.mission_graph): sim_node,
+The same graph as the `mission` launcher (uav_ipp_train.bringup.launcher.mission_graph): sim_node,
 comms_relay and one agent_node per UAV in /uavN, all reading the same mission YAML. The launch ends
 when the sim ends the mission. Pass output_dir:=<folder> to get the records; the launcher's report
-is then `uav_ipp_train.mission_report.write_report(<folder>)`.
+is then `uav_ipp_train.bringup.mission_report.write_report(<folder>)`.
 
 Arguments: mission (YAML, default: the shipped one), planner, policy_path, encoder_path,
 drop_probability, latency, goal_timeout, min_step_period (e.g. 1.0 to follow it in RViz), output_dir.
@@ -19,7 +19,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from uav_ipp_agent.mission import load_mission
-from uav_ipp_train.mission_launcher import GraphOptions, mission_graph
+from uav_ipp_train.bringup.launcher import GraphOptions, mission_graph
 
 ARGUMENTS = {
     'mission': os.path.join(get_package_share_directory('uav_ipp_agent'), 'config', 'mission.yaml'),

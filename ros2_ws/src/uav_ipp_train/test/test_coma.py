@@ -13,11 +13,24 @@ import numpy as np
 import pytest
 import torch
 
-from uav_ipp_agent.actor import (ActorInputSpec, ActorNetwork, ActorArchitecture, bounded_policy, policy_entropy,
-                                 sample_actions)
-from uav_ipp_train.coma import (ComaConfig, ComaLearner, EpisodeBatch, coma_actor_loss, counterfactual_advantage,
-                                soft_update, td_lambda_targets)
-from uav_ipp_train.critic import CriticArchitecture, CriticNetwork
+from uav_ipp_agent.actor import (
+    ActorArchitecture,
+    ActorInputSpec,
+    ActorNetwork,
+    bounded_policy,
+    policy_entropy,
+    sample_actions,
+)
+from uav_ipp_train.learning.coma import (
+    ComaConfig,
+    ComaLearner,
+    EpisodeBatch,
+    coma_actor_loss,
+    counterfactual_advantage,
+    soft_update,
+    td_lambda_targets,
+)
+from uav_ipp_train.learning.critic import CriticArchitecture, CriticNetwork
 
 GRID = (11, 11)
 SMALL_ACTOR = ActorArchitecture(conv_channels=(4,), conv_strides=(2,), hidden=(8,))
@@ -285,7 +298,7 @@ def test_incomplete_episodes_are_refused():
 def test_egocentric_window_recentres_the_world_maps_on_each_uav():
     from uav_ipp_agent.actor import egocentric_window, grid_position
     from uav_ipp_agent.mission import load_mission
-    from uav_ipp_train.missions import BatchedMissions
+    from uav_ipp_sim.batched_world import BatchedMissions
 
     missions = BatchedMissions(load_mission(), 2)
     missions.reset([1, 2])

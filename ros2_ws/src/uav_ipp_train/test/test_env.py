@@ -6,8 +6,8 @@ from pettingzoo.test import parallel_api_test
 from uav_ipp_agent.belief import TOTAL_WEIGHTED_ENTROPY, quantize_increments
 from uav_ipp_agent.features import ACTOR_PLANES, CRITIC_PLANES
 from uav_ipp_agent.mission import load_mission
-from uav_ipp_train.env import MultiUAVMappingEnv
-from uav_ipp_train.missions import BatchedMissions
+from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_train.learning.env import MultiUAVMappingEnv
 
 
 @pytest.fixture(scope='module')

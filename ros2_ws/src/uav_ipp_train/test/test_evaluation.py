@@ -5,9 +5,11 @@ import numpy as np
 import pytest
 
 from uav_ipp_agent.mission import load_mission
-from uav_ipp_train import evaluate_cli
-from uav_ipp_train.evaluation import held_out_seeds, make_team_policy, run_missions
-from uav_ipp_train.metrics import covered_area, f1_score, mission_metrics, rmse, roi_entropy
+from uav_ipp_sim.metrics import covered_area, f1_score, mission_metrics, rmse, roi_entropy
+from uav_ipp_sim.team_policies import make_team_policy
+from uav_ipp_sim.world import held_out_seeds
+from uav_ipp_train.learning import evaluate_cli
+from uav_ipp_train.learning.evaluation import run_missions
 
 
 def test_metrics_on_hand_computable_maps():
@@ -65,14 +67,33 @@ def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
     assert 'unknown team policy' in capsys.readouterr().err
 
 
+def test_evaluate_cli_flies_a_user_terrain_image(tmp_path, capsys):
+    """`--scenarios image` with the PNG from render_terrain: the missions fly that terrain."""
+    from uav_ipp_sim import terrain_cli
+    png = tmp_path / 'terrain.png'
+    assert terrain_cli.main(['--scenario', 'corner', '--seed', '4', '--out', str(png)]) == 0
+    assert evaluate_cli.main(['--missions', '1', '--envs', '1', '--budget', '2', '--scenarios', 'image',
+                              '--policies', 'lawnmower', '--no-progress', '--out', str(tmp_path / 'missing')]) == 2
+    assert 'image_path' in capsys.readouterr().err  # no path: a clear error before any mission
+    out = tmp_path / 'eval'
+    assert evaluate_cli.main(['--missions', '2', '--envs', '2', '--budget', '2', '--scenarios', 'image',
+                              '--set', f'scenario.image_path={png}', '--policies', 'lawnmower', '--no-progress',
+                              '--out', str(out)]) == 0
+    summary = json.loads((out / 'summary.json').read_text())
+    assert [(r['scenario'], r['policy'], r['missions']) for r in summary['rows']] == [('image', 'lawnmower', 2)]
+    assert summary['mission']['scenario']['image_path'] == str(png)
+    assert evaluate_cli.main(['--missions', '1', '--set', 'scenario.no_such_key=1', '--out', str(out)]) == 2
+    assert 'unknown mission key' in capsys.readouterr().err
+
+
 def _curves(seeds, roi_entropy, f1):
-    from uav_ipp_train.evaluation import MissionCurves
+    from uav_ipp_train.learning.evaluation import MissionCurves
     metrics = {'roi_entropy': np.array(roi_entropy, float)[:, None], 'f1': np.array(f1, float)[:, None]}
     return MissionCurves(list(seeds), metrics, np.zeros((len(seeds), 1)), np.zeros((len(seeds), 2, 1, 3)))
 
 
 def test_paired_comparison_matches_a_hand_computed_t_interval():
-    from uav_ipp_train.evaluation import markdown_paired_table, paired_comparisons
+    from uav_ipp_train.learning.evaluation import markdown_paired_table, paired_comparisons
     seeds = [1, 2, 3, 4]
     results = {('strip', 'lawnmower'): _curves(seeds, [0.8, 0.7, 0.9, 0.6], [0.5, 0.6, 0.4, 0.7]),
                ('strip', 'mine'): _curves(seeds, [0.6, 0.6, 0.6, 0.7], [0.6, 0.6, 0.6, 0.6])}

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from uav_ipp_train import experiments
+from uav_ipp_train.learning import experiments_cli as experiments
 
 
 @pytest.mark.slow

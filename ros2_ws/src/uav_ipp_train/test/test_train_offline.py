@@ -8,8 +8,8 @@ import torch
 from uav_ipp_agent.actor import ActorPolicy
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_agent.onboard import DEFAULT_POLICY
-from uav_ipp_train import train_offline_cli
-from uav_ipp_train.episode_dataset import EpisodeAssembler, write_episode
+from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_episode
+from uav_ipp_train.learning import train_offline_cli
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[4] / 'tests' / 'ros_processes'))
 from publish_transitions import mission_transitions  # noqa: E402  (real in-process missions as Transition msgs)

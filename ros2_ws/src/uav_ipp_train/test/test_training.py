@@ -8,12 +8,19 @@ import pytest
 import torch
 
 from uav_ipp_agent.actor import ActorArchitecture, ActorPolicy, PolicyArtifactError
-from uav_ipp_train.coma import ComaConfig
-from uav_ipp_train.critic import CriticArchitecture
-from uav_ipp_train.evaluation import ActorTeamPolicy, run_missions
-from uav_ipp_train.train_cli import main as train_main
-from uav_ipp_train.training import (PRESETS, VALIDATION_SEED_BASE, CheckpointError, EarlyStopping, Trainer,
-                                    TrainConfig)
+from uav_ipp_sim.team_policies import ActorTeamPolicy
+from uav_ipp_train.learning.coma import ComaConfig
+from uav_ipp_train.learning.critic import CriticArchitecture
+from uav_ipp_train.learning.evaluation import run_missions
+from uav_ipp_train.learning.train_cli import main as train_main
+from uav_ipp_train.learning.training import (
+    PRESETS,
+    VALIDATION_SEED_BASE,
+    CheckpointError,
+    EarlyStopping,
+    TrainConfig,
+    Trainer,
+)
 
 TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_cycle=2, cycles=2, eps_anneal_cycles=4,
                    coma=ComaConfig(data_passes=2, batch_size=40, actor_lr=1e-3, critic_lr=1e-3),

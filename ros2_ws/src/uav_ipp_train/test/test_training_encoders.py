@@ -2,13 +2,19 @@
 import numpy as np
 import pytest
 
-from uav_ipp_agent.actor import (ActorArchitecture, ActorInputSpec, ActorNetwork, ActorPolicy, PolicyArtifactError,
-                                 encoder_file_for)
+from uav_ipp_agent.actor import (
+    ActorArchitecture,
+    ActorInputSpec,
+    ActorNetwork,
+    ActorPolicy,
+    PolicyArtifactError,
+    encoder_file_for,
+)
 from uav_ipp_agent.encoders import AutoEncoderMapEncoder, ConvAutoEncoder, PCAEncoder
-from uav_ipp_train.coma import ComaConfig
-from uav_ipp_train.critic import CriticArchitecture
-from uav_ipp_train.evaluation import ActorTeamPolicy, encoded_map_features
-from uav_ipp_train.training import Trainer, TrainConfig
+from uav_ipp_sim.team_policies import ActorTeamPolicy, encoded_map_features
+from uav_ipp_train.learning.coma import ComaConfig
+from uav_ipp_train.learning.critic import CriticArchitecture
+from uav_ipp_train.learning.training import TrainConfig, Trainer
 
 MAP_SHAPE = (4, 493, 493)
 TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_cycle=2, cycles=1,

@@ -1,9 +1,7 @@
 """Figures of missions: metric curves over the budget, final maps with the UAVs' paths."""
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 
 import matplotlib
 
@@ -11,6 +9,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from uav_ipp_agent.atomic_files import atomic_write  # noqa: E402
 from uav_ipp_agent.belief import probability  # noqa: E402
 
 METRIC_LABELS = {'roi_entropy': 'ROI weighted entropy (bits)', 'f1': 'F1 (target, p > 0.5)',
@@ -18,12 +17,10 @@ METRIC_LABELS = {'roi_entropy': 'ROI weighted entropy (bits)', 'f1': 'F1 (target
 
 
 def save_figure(fig, path) -> pathlib.Path:
-    """Write a figure as PNG atomically (temp file in the same folder, then rename)."""
+    """Write a figure as PNG atomically (`atomic_files.atomic_write`)."""
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=path.parent, suffix='.png', delete=False) as handle:
+    with atomic_write(path) as handle:
         fig.savefig(handle, format='png', dpi=110, bbox_inches='tight')
-    os.replace(handle.name, path)
     plt.close(fig)
     return path
 

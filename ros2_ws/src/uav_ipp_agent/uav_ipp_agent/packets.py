@@ -1,0 +1,96 @@
+"""The radio's one patch format and its one fusion function, free of ROS and of the decision core.
+
+A UAV tells its teammates about a measurement with a `TeamPacket` (uav_ipp_msgs/CommsPacket
+without ROS) carrying dense per-cell `CellPatch`es (uav_ipp_msgs/MeasurementPatch without ROS):
+cells ``[row0 : row0 + rows, col0 : col0 + cols]`` of the receiver's map receive ``codes * scale``
+log-odds, codes int8. The codes and scale are `belief.quantize_increments` of the measurement's
+per-pixel increments, expanded to the footprint's cells (`encode_patch`), so a receiver needs no
+model of the sender's camera. `fuse_patches` adds patches to a map of a `BeliefStack`: the agent
+core, bag analysis and transition rebuilding all fuse radio data through it. The batched in-process
+world skips building patches and feeds the same quantized increments to the same kernel
+(`BeliefStack.apply`), which the graph-parity test proves bit-identical.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from .belief import BeliefStack
+from .camera import Footprints
+
+RELAY_SENDER_ID = 0xFFFF        # sender_id of the relay's round-end marker (no UAV has this id)
+
+
+@dataclass(frozen=True)
+class CellPatch:
+    """One measurement on the radio: cells [row0 : row0 + rows, col0 : col0 + cols] receive
+    ``codes * scale`` log-odds (codes (rows, cols) int8)."""
+
+    row0: int
+    col0: int
+    codes: np.ndarray
+    scale: float
+
+    @property
+    def n_bytes(self) -> int:
+        return int(self.codes.size)
+
+
+@dataclass(frozen=True)
+class TeamPacket:
+    """What a UAV tells its teammates about step `step` (uav_ipp_msgs/CommsPacket without ROS)."""
+
+    sender: int
+    sequence: int
+    step: int
+    position: np.ndarray            # (3,) sender pose in `map` (m)
+    remaining: int
+    patches: tuple[CellPatch, ...] = ()
+
+
+def encode_patch(footprints: Footprints, codes: np.ndarray, scale: float, index: int = 0) -> CellPatch:
+    """The dense radio patch of one quantized measurement (codes (P, P) int8) under footprint `index`."""
+    n_r, n_c = int(footprints.n_rows[index]), int(footprints.n_cols[index])
+    rows = footprints.pixel_rows[index, :n_r]
+    cols = footprints.pixel_cols[index, :n_c]
+    return CellPatch(int(footprints.row0[index]), int(footprints.col0[index]),
+                     np.ascontiguousarray(codes[np.ix_(rows, cols)], dtype=np.int8), float(scale))
+
+
+def patch_update(patch: CellPatch) -> tuple[Footprints, np.ndarray]:
+    """A one-entry Footprints and (rows, cols) float32 increments for `BeliefStack.apply`."""
+    n_r, n_c = patch.codes.shape
+    length = max(n_r, n_c, 1)
+    rows = np.zeros((1, length), np.int32)  # cell i of the patch is "pixel" i; padding stays 0
+    cols = np.zeros((1, length), np.int32)
+    rows[0, :n_r] = np.arange(n_r)
+    cols[0, :n_c] = np.arange(n_c)
+    fp = Footprints(np.array([patch.row0], np.int32), np.array([patch.col0], np.int32),
+                    np.array([n_r], np.int32), np.array([n_c], np.int32), rows, cols,
+                    np.full((1, 1), -1, np.int32), np.full((1, 1), -1, np.int32), np.zeros(1))
+    return fp, patch.codes.astype(np.float32) * np.float32(patch.scale)
+
+
+def patch_problem(patch: CellPatch, grid_size: int, max_side: int | None = None) -> str:
+    """Why `patch` cannot be fused into a grid_size^2 map ('' when it can)."""
+    rows, cols = patch.codes.shape
+    if max_side is not None and (rows > max_side or cols > max_side):
+        return f'oversized patch: {rows}x{cols} cells (a footprint has at most {max_side})'
+    if patch.row0 < 0 or patch.col0 < 0 or patch.row0 + rows > grid_size or patch.col0 + cols > grid_size:
+        return f'patch at ({patch.row0}, {patch.col0}) size {rows}x{cols} leaves the {grid_size}x{grid_size} map'
+    if not np.isfinite(patch.scale) or patch.scale < 0:
+        return f'patch has scale {patch.scale}'
+    return ''
+
+
+def fuse_patches(stack: BeliefStack, map_index: int, patches: Iterable[CellPatch]) -> int:
+    """Add radio patches to map `map_index` of `stack`, in the order given; returns how many.
+    Patches must have passed `patch_problem` (the caller decides how to count a bad one)."""
+    fused = 0
+    for patch in patches:
+        fp, increments = patch_update(patch)
+        stack.apply(np.array([map_index]), fp, increments[None])
+        fused += 1
+    return fused

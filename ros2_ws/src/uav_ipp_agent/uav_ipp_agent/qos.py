@@ -1,0 +1,37 @@
+"""The graph's QoS contract: one profile per kind of topic, imported by every node (and the tools).
+
+This and the `*_node.py` modules are the only places in the packages that import rclpy.
+
+| profile          | used for                                                         |
+|------------------|------------------------------------------------------------------|
+| SENSOR           | subscriptions to camera/image_raw, camera_info, pose (best effort, |
+|                  | so any real driver's publisher matches)                          |
+| SENSOR_RELIABLE  | the lock-step sim's camera and pose publishers (a lost frame would |
+|                  | stall a step; compatible with SENSOR subscribers)                |
+| COMMAND          | goal_pose, both ends                                             |
+| COMMS            | comms/out and comms/in, both ends (bursts of a whole team round)  |
+| LATCHED          | maps, paths, status, mission state, ground truth: late joiners    |
+|                  | get the last message                                             |
+| STATUS_WATCH     | subscriptions that must see every status change, not only the last |
+| CLOCK            | /clock                                                           |
+| TRANSITIONS      | /train/transitions (a whole team step arrives at once)            |
+"""
+from __future__ import annotations
+
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+
+
+def _reliable(depth: int, latched: bool = False) -> QoSProfile:
+    durability = QoSDurabilityPolicy.TRANSIENT_LOCAL if latched else QoSDurabilityPolicy.VOLATILE
+    return QoSProfile(depth=depth, reliability=QoSReliabilityPolicy.RELIABLE, durability=durability,
+                      history=QoSHistoryPolicy.KEEP_LAST)
+
+
+SENSOR = qos_profile_sensor_data
+SENSOR_RELIABLE = _reliable(10)
+COMMAND = _reliable(10)
+COMMS = _reliable(100)
+LATCHED = _reliable(1, latched=True)
+STATUS_WATCH = _reliable(10, latched=True)
+CLOCK = _reliable(10)
+TRANSITIONS = _reliable(1000)

@@ -1,0 +1,144 @@
+"""`mission`: run one mission as a ROS 2 graph of separate OS processes (see bringup/launcher.py)."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import pathlib
+import sys
+import time
+
+import yaml
+from ament_index_python.packages import PackageNotFoundError
+
+from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.mission import MissionConfig, MissionConfigError
+from uav_ipp_agent.onboard import PLANNER_NAMES
+from uav_ipp_train.bringup.launcher import (
+    GraphOptions,
+    MissionLauncher,
+    default_mission_file,
+    executable_path,
+    lease_ros_domain,
+    mission_graph,
+    prepare_mission,
+)
+
+
+def _run_dir(args, config: MissionConfig) -> pathlib.Path:
+    if args.run_dir:
+        return pathlib.Path(args.run_dir)
+    name = f'{time.strftime("%Y%m%d-%H%M%S")}-seed{config.seed}-{args.planner}'
+    path = pathlib.Path(args.runs_dir) / name
+    k = 1
+    while path.exists():
+        path = pathlib.Path(args.runs_dir) / f'{name}-{k}'
+        k += 1
+    return path
+
+
+def _mission_started(record_path: pathlib.Path) -> bool:
+    """A record exists and has at least one step measured (a report would show something)."""
+    if not record_path.is_file():
+        return False
+    import numpy as np
+    with np.load(record_path) as record:
+        return str(record['phase']) != 'waiting'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='mission', description='Run one simulated multi-UAV mission as a ROS 2 graph (sim_node, comms_relay, '
+        'one agent_node per UAV, each its own process) and write a run folder with a report.')
+    parser.add_argument('--mission', default=None, help='mission YAML (default: the shipped config/mission.yaml)')
+    parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                        help='override a mission field, e.g. --set budget=4 --set scenario.name=corner')
+    parser.add_argument('--planner', default='greedy', choices=PLANNER_NAMES)
+    parser.add_argument('--policy', default='', help='policy artifact for --planner coma (default: the shipped one)')
+    parser.add_argument('--encoder', default='', help='encoder artifact for --planner coma (default: the recorded one)')
+    parser.add_argument('--drop-probability', type=float, default=0.0, help='relay: per-delivery loss probability')
+    parser.add_argument('--latency', type=float, default=0.0, help='relay: delivery delay (s)')
+    parser.add_argument('--goal-timeout', type=float, default=5.0, help='sim: s a UAV has to answer a step')
+    parser.add_argument('--round-timeout', type=float, default=2.0, help='relay: s to wait for a step\'s packets')
+    parser.add_argument('--comms-wait-timeout', type=float, default=3.0,
+                        help='agents: s to wait for the round-end marker')
+    parser.add_argument('--startup-timeout', type=float, default=60.0, help='sim: s to wait for the graph')
+    parser.add_argument('--min-step-period', type=float, default=0.0,
+                        help='sim: wall s a step lasts at least (e.g. 1.0 to follow the mission live)')
+    parser.add_argument('--timeout', type=float, default=600.0, help='s before the whole mission is given up')
+    parser.add_argument('--runs-dir', default='runs', help='parent of the run folder (default: runs/)')
+    parser.add_argument('--run-dir', default='', help='exact run folder (default: runs/<time>-seed<k>-<planner>)')
+    parser.add_argument('--domain-id', type=int, default=None,
+                        help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free one leased for the run)')
+    parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
+    parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        mission_file = args.mission or default_mission_file()
+        config, ros_parameters = prepare_mission(mission_file, args.set)
+        if not args.round_timeout < args.comms_wait_timeout < args.goal_timeout:
+            # A slow round must end at the relay before the agents stop waiting for it, and the agents
+            # must decide before the sim gives up on them.
+            raise MissionConfigError(f'timeouts must satisfy --round-timeout ({args.round_timeout:g}) < '
+                                     f'--comms-wait-timeout ({args.comms_wait_timeout:g}) < '
+                                     f'--goal-timeout ({args.goal_timeout:g})')
+        executables = {(s.package, s.executable) for s in mission_graph(config, GraphOptions())}
+        if args.record:
+            executables.add(('uav_ipp_train', 'record'))
+        for package, exe in sorted(executables):
+            if not executable_path(package, exe).is_file():
+                raise MissionConfigError(f'{package} {exe} is not installed ({executable_path(package, exe)}): '
+                                         'run `make setup`')
+    except (MissionConfigError, PackageNotFoundError) as error:
+        print(f'mission: {error}', file=sys.stderr)
+        return 2
+    explicit = args.domain_id if args.domain_id is not None else os.environ.get('ROS_DOMAIN_ID')
+    with contextlib.ExitStack() as stack:
+        domain_id = int(explicit) if explicit not in (None, '') else stack.enter_context(lease_ros_domain())
+        return _run(args, config, ros_parameters, domain_id)
+
+
+def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> int:
+    run_dir = _run_dir(args, config).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run_mission_file = run_dir / 'mission.yaml'
+    with atomic_write(run_mission_file, 'w') as f:
+        yaml.safe_dump(ros_parameters, f, sort_keys=False)
+    options = GraphOptions(planner=args.planner, policy_path=os.path.abspath(args.policy) if args.policy else '',
+                           encoder_path=os.path.abspath(args.encoder) if args.encoder else '',
+                           drop_probability=args.drop_probability, latency=args.latency,
+                           goal_timeout=args.goal_timeout, round_timeout=args.round_timeout,
+                           comms_wait_timeout=args.comms_wait_timeout, startup_timeout=args.startup_timeout,
+                           min_step_period=args.min_step_period, extra_subscribers=1 if args.record else 0,
+                           output_dir=str(run_dir))
+    launcher = MissionLauncher(run_dir, str(run_mission_file), mission_graph(config, options), domain_id, args.record)
+    print(f'mission: {config.n_agents} UAVs, seed {config.seed}, scenario {config.scenario.name}, planner '
+          f'{args.planner}, budget {config.budget}; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}', flush=True)
+    code = None
+    try:
+        launcher.start()
+        code = launcher.wait(args.timeout)
+    except KeyboardInterrupt:
+        print('mission: interrupted, stopping the graph', file=sys.stderr)
+    finally:
+        launcher.stop()
+    if code is None:
+        print(f'mission: did not finish (timeout {args.timeout:g} s or interrupted); logs in {run_dir / "logs"}',
+              file=sys.stderr)
+    elif code != 0:
+        print(f'mission: the sim ended with code {code} (aborted); logs in {run_dir / "logs"}', file=sys.stderr)
+    if not args.no_report and _mission_started(run_dir / 'mission_record.npz'):
+        from uav_ipp_train.bringup.mission_report import write_report  # matplotlib: only when a report is made
+        summary = write_report(run_dir)
+        print(f'mission: report {run_dir / "report.png"}, metrics {run_dir / "metrics.json"}')
+        print('mission: ' + ', '.join(f'{k} {v:.4f}' for k, v in summary['global'].items()))
+    print(f'mission: run folder {run_dir}')
+    return 0 if code == 0 else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,150 @@
+"""Evaluation of team policies on fixed held-out missions: metric curves over the budget.
+
+Team policies (`uav_ipp_sim.team_policies`) fly the batched world (`uav_ipp_sim.batched_world`) as the
+agent nodes would, so an evaluation here and a mission of the ROS graph with the same seed fly the
+same paths (tests/test_graph_parity.py). Held-out seeds are fixed (`uav_ipp_sim.world.held_out_seeds`),
+far from the seeds training draws, so every planner and every trained policy meets the same 50
+missions per scenario.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from uav_ipp_agent.mission import MissionConfig
+from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_sim.metrics import METRIC_NAMES
+from uav_ipp_sim.team_policies import BASELINE_PLANNERS, TeamPolicy
+
+
+@dataclass
+class MissionCurves:
+    """Per-mission metric curves: metrics[name] is (n_missions, budget + 1), step 0 = after the first
+    measurement; rewards (n_missions, budget); paths (n_missions, budget + 1, N, 3) lattice nodes."""
+
+    seeds: list[int]
+    metrics: dict[str, np.ndarray]
+    rewards: np.ndarray
+    paths: np.ndarray
+    final_logodds: list[np.ndarray] = field(default_factory=list)
+    truth: list[np.ndarray] = field(default_factory=list)
+
+    def final(self, name: str) -> np.ndarray:
+        return self.metrics[name][:, -1]
+
+
+def run_missions(config: MissionConfig, team_policy: TeamPolicy, seeds: Sequence[int], n_envs: int = 8,
+                 keep_maps: int = 1, progress=None) -> MissionCurves:
+    """Fly every mission of `seeds` with `team_policy`, n_envs at a time; record metric curves.
+
+    keep_maps: how many missions (the first ones) keep their final global map and truth for plots.
+    progress: optional callable(n_missions_done) for a progress bar."""
+    seeds = list(seeds)
+    n_steps = config.budget
+    metrics = {name: np.zeros((len(seeds), n_steps + 1)) for name in METRIC_NAMES}
+    rewards = np.zeros((len(seeds), n_steps), dtype=np.float32)
+    paths = np.zeros((len(seeds), n_steps + 1, config.n_agents, 3), dtype=np.int64)
+    final_maps, truths = [], []
+    missions = BatchedMissions(config, n_envs=min(n_envs, len(seeds)))
+    for start in range(0, len(seeds), missions.n_envs):
+        chunk = seeds[start:start + missions.n_envs]
+        envs = np.arange(len(chunk))
+        # pad a short last chunk with repeats so the batch stays full; padded results are dropped
+        batch_seeds = chunk + chunk[:1] * (missions.n_envs - len(chunk))
+        missions.reset(batch_seeds)
+        if hasattr(team_policy, 'reset'):
+            team_policy.reset(missions, np.arange(missions.n_envs))
+        rows = np.arange(start, start + len(chunk))
+        _record(missions, metrics, paths, rows, envs, 0)
+        for t in range(n_steps):
+            result = missions.step(team_policy(missions))
+            rewards[rows, t] = result.rewards[envs]
+            _record(missions, metrics, paths, rows, envs, t + 1)
+        for env, row in zip(envs, rows):
+            if row < keep_maps:
+                final_maps.append(missions.global_logodds(env).copy())
+                truths.append(missions.truth[env].copy())
+        if progress is not None:
+            progress(len(chunk))
+    return MissionCurves(seeds, metrics, rewards, paths, final_maps, truths)
+
+
+def _record(missions, metrics, paths, rows, envs, t) -> None:
+    for env, row in zip(envs, rows):
+        for name, value in missions.metrics(env).items():
+            metrics[name][row, t] = value
+        paths[row, t] = missions.nodes[env]
+
+
+def summary_rows(results: dict) -> list[dict]:
+    """Mean and std of the final metrics per (scenario, policy): results[(scenario, policy)] = curves."""
+    rows = []
+    for (scenario, policy), curves in results.items():
+        row = {'scenario': scenario, 'policy': policy, 'missions': len(curves.seeds)}
+        for name in METRIC_NAMES:
+            final = curves.final(name)
+            row[f'{name}_mean'] = float(final.mean())
+            row[f'{name}_std'] = float(final.std())
+        row['return_mean'] = float(curves.rewards.sum(axis=1).mean())
+        rows.append(row)
+    return rows
+
+
+PAIRED_METRICS = (('roi_entropy', 'min'), ('f1', 'max'))
+
+
+def paired_comparisons(results: dict, baselines: Sequence[str] = BASELINE_PLANNERS,
+                       metrics: Sequence[tuple[str, str]] = PAIRED_METRICS) -> list[dict]:
+    """Every evaluated non-baseline policy against every baseline on the same missions (paired by seed).
+
+    For each metric: the mean of (policy - baseline) over missions with a 95 % t interval, and the share of
+    missions where the policy did better. The missions are shared, so a paired interval separates a real
+    margin from the spread between terrains that the +- std of the summary table mixes in."""
+    from scipy import stats
+
+    rows = []
+    for (scenario, policy), curves in results.items():
+        if policy in baselines:
+            continue
+        for baseline in baselines:
+            other = results.get((scenario, baseline))
+            if other is None:
+                continue
+            if list(other.seeds) != list(curves.seeds):
+                raise ValueError(f'{scenario}: {policy} and {baseline} flew different missions; cannot pair them')
+            row = {'scenario': scenario, 'policy': policy, 'baseline': baseline, 'missions': len(curves.seeds)}
+            for name, better in metrics:
+                diff = curves.final(name) - other.final(name)
+                half = (float(stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff)))
+                        if len(diff) > 1 else float('nan'))
+                row[f'{name}_diff'] = float(diff.mean())
+                row[f'{name}_ci95'] = half
+                row[f'{name}_win_share'] = float(np.mean(diff < 0 if better == 'min' else diff > 0))
+            rows.append(row)
+    return rows
+
+
+def markdown_paired_table(rows: list[dict], metrics: Sequence[tuple[str, str]] = PAIRED_METRICS) -> str:
+    """The paired comparisons as a markdown table: mean difference [95 % interval], share of missions won."""
+    header = '| scenario | policy | vs | ' + ' | '.join(f'{n} diff [95 % CI], missions won' for n, _ in metrics) + ' |'
+    lines = [header, '|' + '---|' * (3 + len(metrics))]
+    for row in rows:
+        cells = []
+        for name, _ in metrics:
+            d, h = row[f'{name}_diff'], row[f'{name}_ci95']
+            cells.append(f'{d:+.4f} [{d - h:+.4f}, {d + h:+.4f}], {row[f"{name}_win_share"]:.0%}')
+        lines.append(f"| {row['scenario']} | {row['policy']} | {row['baseline']} | " + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """The summary as a markdown table, mean +- std of each final metric."""
+    header = '| scenario | policy | missions | ' + ' | '.join(METRIC_NAMES) + ' | return |'
+    lines = [header, '|' + '---|' * (4 + len(METRIC_NAMES))]
+    for row in rows:
+        cells = [f"{row[f'{n}_mean']:.4f} +- {row[f'{n}_std']:.4f}" for n in METRIC_NAMES]
+        lines.append(f"| {row['scenario']} | {row['policy']} | {row['missions']} | " + ' | '.join(cells)
+                     + f" | {row['return_mean']:.3f} |")
+    return '\n'.join(lines) + '\n'

@@ -1,0 +1,132 @@
+"""`experiments`: the paper's ADR study - train none / pca / ae actors per scenario, plot, evaluate.
+
+For every scenario (default: the paper's three, ``strip`` / ``corner`` / ``middle_strip``) and encoder:
+
+1. pca / ae artifacts: maps collected from baseline rollouts of that scenario (`collect_maps_cli.collect_env_maps`)
+   and fitted with the ADR fitting code (`encoder_fitting.fit_encoder`, its ``cpu`` preset unless told
+   otherwise), or reused from ``--encoder-dir`` (``{kind}_{scenario}.npz``);
+2. a COMA run of the chosen training preset restricted to that scenario (resumed if its folder holds an
+   unfinished run, skipped if finished). The actor's egocentric re-centring of the pooled map planes only
+   exists for ``none`` (PCA coefficients and AE latents are not maps), so by default it is switched off for
+   every encoder here: the comparison is the paper's, same actor, different inputs (``--egocentric-actor``
+   keeps it for ``none``). The critic, which always reads the pooled planes, is the same for all;
+3. per scenario one figure with the training curves of the three encoders - team reward, mean Q of the
+   taken actions, policy entropy (the paper's Figures 10-15: reward, Q and entropy per scenario);
+4. the evaluation table: each trained policy (its best validation checkpoint) against the baselines
+   random / lawnmower / greedy IG on the same held-out missions (`evaluation.run_missions`), with the mission
+   file's reward (paper Eq. 1), as the ``evaluate`` CLI reports it.
+
+Writes ``OUT/experiments.md`` (table + figure list), ``OUT/evaluation.json``, ``OUT/fig_<scenario>.png``;
+runs under ``OUT/runs/<scenario>_<encoder>``, encoders under ``OUT/encoders``.
+
+    experiments --preset smoke --out runs/experiments-smoke --eval-missions 5
+    experiments --preset default --cycles 300 --out runs/experiments --eval-missions 50
+
+Cost (bench/bench_training.py, default preset batch of 30 missions, 2 threads): a cycle takes ~1.1 s with
+``none`` and ~4.5 s with ``pca`` / ``ae`` (their full-resolution map channels dominate), so 300 cycles per
+run are ~6 + 23 + 23 min per scenario, ~2.6 h for all three, plus ~2 min per encoder fit and the table.
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from uav_ipp_agent.mission import MissionConfig
+from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
+from uav_ipp_sim.world import held_out_seeds
+from uav_ipp_train.learning.evaluation import paired_comparisons, run_missions, summary_rows
+from uav_ipp_train.learning.training import Trainer, read_checkpoint
+
+ENCODERS = ('none', 'pca', 'ae')
+CURVES = (('team_reward', 'team reward per step'), ('mean_q', 'mean Q of the taken actions'),
+          ('policy_entropy', 'policy entropy (nats)'))
+
+
+def scenario_mission(base: MissionConfig, scenario: str) -> MissionConfig:
+    return base.replace(scenario=dataclasses.replace(base.scenario, name=scenario))
+
+
+def encoder_artifact(kind: str, scenario: str, out: Path, base: MissionConfig, *, collect_missions: int,
+                     fit_preset: str, seed: int, encoder_dir: Path | None, progress: bool) -> Path:
+    """A fitted ``kind`` encoder for ``scenario``: reused from encoder_dir / out, else collected and fitted."""
+    from uav_ipp_train.adr.encoder_fitting import fit_encoder
+    from uav_ipp_train.adr.map_collection import collect_env_maps
+    from uav_ipp_train.adr.map_dataset import METADATA_FILE, MapDataset
+
+    name = f'{kind}_{scenario}.npz'
+    for folder in (encoder_dir, out / 'encoders'):
+        if folder is not None and (folder / name).is_file():
+            return folder / name
+    maps = out / 'maps' / scenario
+    if (maps / METADATA_FILE).exists():
+        dataset = MapDataset.open(maps)
+    else:
+        dataset = collect_env_maps(maps, base, collect_missions, scenarios=(scenario,), seed=seed, progress=progress)
+    return fit_encoder(kind, dataset, preset=fit_preset, seed=seed, progress=progress).save(out / 'encoders' / name)
+
+
+def train_run(run_dir: Path, config, progress: bool) -> Path:
+    """Train (or resume, or skip a finished) run; returns its best policy."""
+    checkpoint = run_dir / 'checkpoint.pt'
+    if checkpoint.exists():
+        state = read_checkpoint(checkpoint)
+        if state['stopped'] or state['progress']['cycle'] >= config.cycles:
+            return run_dir / 'policy.pt'
+        trainer = Trainer.resume(run_dir, progress=progress)
+    else:
+        trainer = Trainer(config, run_dir, progress=progress)
+    trainer.train()
+    return run_dir / 'policy.pt'
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    if len(values) < 2 or window <= 1:
+        return values
+    window = min(window, len(values))
+    kernel = np.ones(window) / window
+    padded = np.concatenate([np.full(window - 1, values[0]), values])
+    return np.convolve(padded, kernel, mode='valid')
+
+
+def read_history(run_dir: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with open(run_dir / 'history.csv', newline='') as f:
+        rows = list(csv.DictReader(f))
+    return {key: np.array([float(r[key]) for r in rows]) for key in ('cycle', *(k for k, _ in CURVES))}
+
+
+def plot_training_curves(scenario: str, histories: dict[str, dict], path: Path, smooth: int) -> Path:
+    """One figure per scenario: reward, Q and policy entropy over training cycles, a line per encoder."""
+    from uav_ipp_train.plots import plt, save_figure
+
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(15, 4))
+    for ax, (key, label) in zip(axes, CURVES):
+        for encoder, history in histories.items():
+            ax.plot(history['cycle'], moving_average(history[key], smooth), label=encoder)
+        ax.set_xlabel('training cycle')
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f'{scenario}: COMA training per ADR encoder (moving average of {smooth} cycles)')
+    return save_figure(fig, path)
+
+
+def evaluate_policies(base: MissionConfig, scenarios: Sequence[str], policies: dict, n_missions: int,
+                      baselines: Sequence[str] = BASELINE_PLANNERS, n_envs: int = 10) -> tuple[list[dict], list[dict]]:
+    """Summary rows and paired comparisons of every trained policy and baseline on the same held-out
+    missions per scenario."""
+    seeds = held_out_seeds(n_missions)
+    results = {}
+    for scenario in scenarios:
+        config = scenario_mission(base, scenario)
+        for encoder, path in policies.get(scenario, {}).items():  # flown as the agent nodes fly them
+            results[(scenario, f'coma-{encoder}')] = run_missions(config, make_team_policy('coma', config, str(path)),
+                                                                  seeds, n_envs=n_envs, keep_maps=0)
+        for name in baselines:
+            results[(scenario, name)] = run_missions(config, make_team_policy(name, config), seeds, n_envs=n_envs,
+                                                     keep_maps=0)
+    return summary_rows(results), paired_comparisons(results, baselines)

@@ -1,0 +1,107 @@
+"""`experiments`: the paper's ADR study from the command line (see learning/experiments.py)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.mission import MissionConfigError, load_mission
+from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
+from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table
+from uav_ipp_train.learning.experiments import (
+    ENCODERS,
+    encoder_artifact,
+    evaluate_policies,
+    plot_training_curves,
+    read_history,
+    scenario_mission,
+    train_run,
+)
+from uav_ipp_train.learning.training import PRESETS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='experiments', description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog='\n'.join(__doc__.splitlines()[2:]))
+    parser.add_argument('--out', required=True)
+    parser.add_argument('--preset', choices=sorted(PRESETS), default='default')
+    parser.add_argument('--cycles', type=int, help='training cycles per run (default: the preset\'s)')
+    parser.add_argument('--scenarios', nargs='+', default=list(PAPER_SCENARIOS), choices=tuple(SCENARIOS))
+    parser.add_argument('--encoders', nargs='+', default=list(ENCODERS), choices=('none', 'pca', 'ae', 'uae'))
+    parser.add_argument('--mission', help='mission YAML (default: the packaged paper setup)')
+    parser.add_argument('--encoder-dir', help='reuse {kind}_{scenario}.npz artifacts from this folder')
+    parser.add_argument('--collect-missions', type=int, default=300, help='rollouts per scenario for encoder maps')
+    parser.add_argument('--fit-preset', default='cpu', help='encoder_fitting preset (cpu | paper)')
+    parser.add_argument('--eval-missions', type=int, default=50, help='held-out missions per scenario and policy')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--threads', type=int, default=2)
+    parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
+    parser.add_argument('--egocentric-actor', action='store_true',
+                        help="keep the actor's egocentric map view for 'none' (default: off for a like-for-like study)")
+    parser.add_argument('--no-evaluation', action='store_true',
+                        help='train and plot only (e.g. one process per scenario; a final run without it evaluates)')
+    parser.add_argument('--no-progress', action='store_true')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    progress = not args.no_progress
+    try:
+        base = load_mission(args.mission)
+        preset = PRESETS[args.preset]
+        # A shortened run keeps the preset's shape: exploration is annealed over the same share of the cycles.
+        shortened = {} if not args.cycles else {
+            'cycles': args.cycles,
+            'eps_anneal_cycles': max(1, round(args.cycles * preset.eps_anneal_cycles / preset.cycles))}
+        preset = preset.replace(seed=args.seed, threads=args.threads, mission_path=args.mission or '',
+                                actor=dataclasses.replace(preset.actor, egocentric=args.egocentric_actor),
+                                **shortened)
+        encoder_dir = Path(args.encoder_dir) if args.encoder_dir else None
+        policies: dict[str, dict[str, Path]] = {}
+        figures = []
+        for scenario in args.scenarios:
+            histories = {}
+            for encoder in args.encoders:
+                path = '' if encoder == 'none' else str(encoder_artifact(
+                    encoder, scenario, out, scenario_mission(base, scenario), collect_missions=args.collect_missions,
+                    fit_preset=args.fit_preset, seed=args.seed, encoder_dir=encoder_dir, progress=progress))
+                config = preset.replace(scenarios=(scenario,), encoder=encoder, encoder_path=path)
+                run_dir = out / 'runs' / f'{scenario}_{encoder}'
+                policies.setdefault(scenario, {})[encoder] = train_run(run_dir, config, progress)
+                histories[encoder] = read_history(run_dir)
+            figures.append(plot_training_curves(scenario, histories, out / f'fig_{scenario}.png', args.smooth))
+        if args.no_evaluation:
+            print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
+                  f'under {out} (no evaluation)')
+            return 0
+        rows, paired = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
+    except (ValueError, OSError, MissionConfigError) as error:
+        print(f'experiments: error: {error}', file=sys.stderr)
+        return 2
+    table = markdown_table(rows)
+    report = ['# ADR experiments', '',
+              f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seed {args.seed}; '
+              f'{args.eval_missions} held-out missions per scenario and policy (reward: the mission file\'s Eq. 1).',
+              '', '## Training curves (paper Figures 10-15: reward, Q, policy entropy per scenario)', '',
+              *[f'- `{f.name}`' for f in figures], '', '## Evaluation', '', table,
+              'Paired over the same missions (trained policy minus baseline; ROI entropy: lower is better, '
+              'F1: higher is better):', '', markdown_paired_table(paired)]
+    with atomic_write(out / 'experiments.md', 'w') as f:
+        f.write('\n'.join(report))
+    with atomic_write(out / 'evaluation.json', 'w') as f:
+        json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired,
+                   'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}}, f, indent=2)
+    print(table)
+    print(f'experiments: wrote {out}/experiments.md, evaluation.json and {len(figures)} figures')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

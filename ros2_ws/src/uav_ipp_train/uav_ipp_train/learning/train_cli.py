@@ -1,0 +1,105 @@
+"""`train`: COMA training of the decentralized actors (presets smoke / default / paper).
+
+Examples (``train`` = ``python -m uav_ipp_train.learning.train_cli`` or ``ros2 run uav_ipp_train train``)::
+
+    train --preset smoke --out runs/smoke
+    train --preset default --out runs/default --export ros2_ws/src/uav_ipp_agent/uav_ipp_agent/policies/default.pt
+    train --preset default --encoder pca --encoder-path models/pca.npz --out runs/pca
+    train --resume runs/default                                               # continue after a stop
+    tensorboard --logdir runs/default/tb
+
+Prints a JSON summary (first / best / last validation, where the policy is); exit status 2 on bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, encoder_file_for
+from uav_ipp_agent.encoders import EncoderArtifactError
+from uav_ipp_agent.mission import MissionConfigError
+from uav_ipp_sim.terrain import SCENARIOS
+from uav_ipp_train.learning.training import PRESETS, CheckpointError, Trainer
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='train', description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog='\n'.join(__doc__.splitlines()[2:]))
+    parser.add_argument('--preset', choices=sorted(PRESETS), default='default')
+    parser.add_argument('--out', help='run folder (checkpoint, policies, history, TensorBoard)')
+    parser.add_argument('--resume', metavar='RUN', help='continue the run in this folder (or checkpoint.pt)')
+    parser.add_argument('--export', metavar='POLICY_PT',
+                        help='copy the best policy (and its encoder) here when training ends')
+    group = parser.add_argument_group('overrides of the preset')
+    group.add_argument('--mission', dest='mission_path', help='mission YAML (default: the packaged paper setup)')
+    group.add_argument('--scenarios', nargs='+', choices=tuple(SCENARIOS))
+    group.add_argument('--encoder', choices=('none', 'pca', 'ae', 'uae'))
+    group.add_argument('--encoder-path', help='encoder artifact (.npz from fit_encoder) for pca / ae / uae')
+    group.add_argument('--cycles', type=int)
+    group.add_argument('--seed', type=int)
+    group.add_argument('--threads', type=int, help='torch CPU threads')
+    group.add_argument('--n-envs', type=int, help='missions stepped at once')
+    group.add_argument('--episodes-per-cycle', type=int)
+    group.add_argument('--eval-every', type=int)
+    group.add_argument('--eval-missions', type=int, help='validation missions per scenario')
+    group.add_argument('--patience', type=int, help='validations without windowed improvement before stopping')
+    group.add_argument('--data-passes', type=int)
+    group.add_argument('--batch-size', type=int)
+    parser.add_argument('--no-progress', action='store_true')
+    parser.add_argument('--no-tensorboard', action='store_true')
+    return parser
+
+
+_TRAIN_OVERRIDES = ('mission_path', 'scenarios', 'encoder', 'encoder_path', 'cycles', 'seed', 'threads', 'n_envs',
+                    'episodes_per_cycle', 'eval_every', 'eval_missions', 'patience')
+_COMA_OVERRIDES = ('data_passes', 'batch_size')
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.resume:
+            ignored = [name for name in _TRAIN_OVERRIDES + _COMA_OVERRIDES
+                       if name != 'cycles' and getattr(args, name) is not None]
+            if ignored:
+                parser.error(f'--resume continues the run as configured; only --cycles may change '
+                             f'(got {", ".join("--" + n.replace("_", "-") for n in ignored)})')
+            trainer = Trainer.resume(args.resume, cycles=args.cycles, progress=not args.no_progress,
+                                     tensorboard=not args.no_tensorboard)
+        else:
+            if not args.out:
+                parser.error('--out is required (or --resume RUN)')
+            overrides = {name: getattr(args, name) for name in _TRAIN_OVERRIDES if getattr(args, name) is not None}
+            if 'scenarios' in overrides:
+                overrides['scenarios'] = tuple(overrides['scenarios'])
+            config = PRESETS[args.preset]
+            coma = {name: getattr(args, name) for name in _COMA_OVERRIDES if getattr(args, name) is not None}
+            if coma:
+                overrides['coma'] = dataclasses.replace(config.coma, **coma)
+            if 'n_envs' in overrides and 'episodes_per_cycle' not in overrides:
+                overrides['episodes_per_cycle'] = overrides['n_envs']
+            config = config.replace(**overrides)
+            if (Path(args.out) / 'checkpoint.pt').exists():
+                parser.error(f'{args.out} already holds a run: pass --resume {args.out} to continue it')
+            trainer = Trainer(config, args.out, progress=not args.no_progress, tensorboard=not args.no_tensorboard)
+        summary = trainer.train()
+        if args.export:
+            policy_path = Path(summary['policy'])
+            policy = ActorPolicy.load(policy_path)
+            encoder = None if policy.encoder is None else encoder_file_for(policy_path)
+            summary['exported'] = str(policy.save(args.export, encoder))
+    except (ValueError, OSError, MissionConfigError, CheckpointError, PolicyArtifactError,
+            EncoderArtifactError) as error:
+        print(f'train: error: {error}', file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
