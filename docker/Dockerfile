@@ -21,7 +21,7 @@ COPY ros2_ws/src /opt/uav_ipp/ros2_ws/src
 WORKDIR /opt/uav_ipp/ros2_ws
 RUN source /opt/ros/jazzy/setup.bash \
     && source /opt/uav_ipp/venv/bin/activate \
-    && colcon build --cmake-args -DBUILD_TESTING=OFF
+    && colcon build --base-paths src --cmake-args -DBUILD_TESTING=OFF
 
 ENV ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 COPY docker/entrypoint.sh /entrypoint.sh

@@ -58,19 +58,39 @@ fi
 # --- 3. colcon build -------------------------------------------------------------------------------
 # Rebuild when a package's build inputs change. Python package folders are symlinked (--symlink-install),
 # so editing or adding a module needs no rebuild; a new entry point, message, config or launch file does.
-build_key=$( (cd "$ws/src" && find . -type f \( -name setup.py -o -name setup.cfg -o -name package.xml \
+# The PyPI wheels have no tf2_msgs (the type of /tf, /tf_static); compat/tf2_msgs is a stand-in with the
+# upstream TFMessage, built only when no underlay prefix (the venv, or an incoming AMENT_PREFIX_PATH entry
+# outside this workspace's install/) and no package in src/ provides tf2_msgs: a full ROS install's own wins.
+base_paths=(src)
+src_tf2_msgs=$(grep -rls --include=package.xml '<name>tf2_msgs</name>' "$ws/src" || true)
+if [ -d "$ws/compat/tf2_msgs" ] && [ -z "$src_tf2_msgs" ]; then
+  base_paths=(src compat)
+  IFS=: read -r -a incoming <<< "${AMENT_PREFIX_PATH:-}"
+  for prefix in "$venv" "${incoming[@]}"; do
+    case "$prefix" in ''|"$ws/install"|"$ws/install/"*) continue ;; esac
+    if [ -f "$prefix/share/tf2_msgs/package.xml" ]; then
+      say "tf2_msgs found in $prefix: not building the stand-in (ros2_ws/compat)"; base_paths=(src); break
+    fi
+  done
+fi
+key_paths=(src); [ -d "$ws/compat" ] && key_paths+=(compat)
+build_key=$( (cd "$ws" && find "${key_paths[@]}" -type f \( -name setup.py -o -name setup.cfg -o -name package.xml \
     -o -name CMakeLists.txt -o -path '*/msg/*' -o -path '*/srv/*' -o -path '*/config/*' -o -path '*/launch/*' \
-    -o -path '*/resource/*' \) -not -path '*/__pycache__/*' | LC_ALL=C sort | xargs sha256sum) | sha256sum | cut -d' ' -f1)
+    -o -path '*/resource/*' -o -path 'compat/*' \) -not -path '*/__pycache__/*' | LC_ALL=C sort | xargs sha256sum;
+    printf 'base-paths: %s\n' "${base_paths[*]}") | sha256sum | cut -d' ' -f1)
 if stage_done build "$build_key" && [ -f "$ws/install/setup.bash" ]; then
   say "workspace build up to date"
 else
-  say "colcon build ($ws)"
+  say "colcon build ($ws, base paths: ${base_paths[*]})"
+  if [ "${base_paths[*]}" = src ] && [ -z "$src_tf2_msgs" ]; then
+    rm -rf "$ws/install/tf2_msgs" "$ws/build/tf2_msgs"  # a stand-in left from before would shadow the underlay's
+  fi
   (
     cd "$ws"
     export VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH"
     export AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv"
     unset PYTHONPATH
-    colcon --log-base log build --symlink-install --event-handlers console_direct- \
+    colcon --log-base log build --base-paths "${base_paths[@]}" --symlink-install --event-handlers console_direct- \
       --cmake-args -DBUILD_TESTING=OFF "-DPython3_EXECUTABLE=$venv/bin/python" >"$ws/log-build.txt" 2>&1 ||
       { tail -40 "$ws/log-build.txt" >&2; die "colcon build failed (full log: $ws/log-build.txt)"; }
   )

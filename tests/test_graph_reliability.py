@@ -14,45 +14,8 @@ import pytest
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent / 'ros_processes'))
 from graph_probe import INJECTED  # noqa: E402
+from mission_runs import agent_record, finish, start_mission, start_probe  # noqa: E402
 from uav_ipp_msgs.msg import AgentStatus, MissionState  # noqa: E402
-
-PROBE = pathlib.Path(__file__).parent / 'ros_processes' / 'graph_probe.py'
-
-
-def start_mission(run_dir, ros_env, overrides, *extra):
-    command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
-               '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *extra]
-    for item in overrides:
-        command += ['--set', item]
-    return subprocess.Popen(command, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def finish(mission, run_dir, probe=None):
-    """Wait for the launcher (and the probe); returns (launcher output, probe report or None)."""
-    try:
-        output, _ = mission.communicate(timeout=150)
-        report = None
-        if probe is not None:
-            probe_out, probe_err = probe.communicate(timeout=30)
-            assert probe.returncode == 0, f'probe:\n{probe_out}\n{probe_err}'
-            report = json.loads(probe_out.strip().splitlines()[-1])
-    finally:
-        for process in (mission, probe):
-            if process is not None and process.poll() is None:
-                process.kill()
-    logs = '\n'.join(f'--- {p.name}\n{p.read_text()}' for p in sorted((run_dir / 'logs').glob('*.log')))
-    return output + '\n' + logs, report
-
-
-def start_probe(ros_env, run_dir, n_agents, *args):
-    return subprocess.Popen([sys.executable, str(PROBE), '--n-agents', str(n_agents), '--run-dir', str(run_dir),
-                             '--timeout', '80', *args], env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-
-
-def agent_record(run_dir, uav):
-    with np.load(run_dir / 'agents' / f'uav{uav}.npz') as record:
-        return {name: record[name].copy() for name in record.files}
 
 
 def test_bad_images_poses_and_packets_are_counted_and_the_mission_completes(tmp_path, ros_env):

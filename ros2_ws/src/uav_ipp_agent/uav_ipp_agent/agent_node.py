@@ -10,8 +10,15 @@ Topics (relative to the UAV namespace):
        comms/out (CommsPacket with this step's MeasurementPatch), map (OccupancyGrid, reliable +
        transient-local, throttled), path (nav_msgs/Path), status (uav_ipp_msgs/AgentStatus, reliable +
        transient-local, on every change and as a heartbeat)
-An image and a pose are paired by identical header stamps. Bad inputs are logged, counted in the
-AgentStatus counters and dropped; the node keeps running. It never subscribes to ground truth.
+Two modes (`mode`):
+  lockstep  (with the lock-step sim): an image and a pose are paired by identical header stamps, and the
+            step's decision waits for the relay's round-end marker (`onboard.OnboardAgent`);
+  drivers   (real drivers, or the sim in drivers mode): the agent runs on its own clock, driven only by
+            pose, camera and comms (`waypoint_cycle.WaypointCycle`: fly, settle, capture the first image
+            bracketed by pose samples, fuse and share, decide, command the next waypoint); teammates'
+            packets are fused as they arrive. docs/drivers.md is the contract.
+Bad inputs are logged, counted in the AgentStatus counters and dropped; the node keeps running. It never
+subscribes to ground truth.
 With planner:=coma the node refuses to start (exit code 2, a one-line reason) when the policy or
 encoder artifact is missing, corrupt or does not match the mission.
 """
@@ -28,6 +35,8 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Path
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
@@ -37,7 +46,8 @@ from . import qos
 from .atomic_files import atomic_write
 from .mission import MissionConfigError
 from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
-from .rejections import COUNTERS, Rejected
+from .packets import pack_patches
+from .rejections import COUNTERS, REJECTED_POSES, Rejected
 from .ros_messages import (
     declare_mission,
     declare_parameters,
@@ -49,11 +59,22 @@ from .ros_messages import (
     stamp_ns,
     time_msg,
 )
+from .waypoint_cycle import CycleConfig, CycleState, WaypointCycle
 
 LOG_BURST = 10  # rejection log lines per counter and second (all are counted)
 
+# Timers run on the steady clock: with use_sim_time the ROS clock stands still until the sim starts it.
+WALL_CLOCK = RosClock(clock_type=ClockType.STEADY_TIME)
+
 PARAMETERS = (
     ('uav_id', 0, 'UAV index N (0-based; the node runs in namespace /uavN)'),
+    ('mode', 'lockstep', 'lockstep (with the lock-step sim) | drivers (own clock: real drivers or the drivers sim)'),
+    ('arrival_tolerance', 0.25, 'drivers: m a pose may be from the waypoint to count as there'),
+    ('settle_time', 0.3, 'drivers: s the pose must stay at the waypoint before capturing'),
+    ('max_image_pose_skew', 0.06, 'drivers: s pose samples may be before / after an image stamp'),
+    ('waypoint_timeout', 20.0, 'drivers: s to reach a commanded waypoint (then re-command, then hold)'),
+    ('max_waypoint_retries', 2, 'drivers: re-commands of a waypoint not reached before holding'),
+    ('max_stamp_age', 1.0, 'drivers: s a pose / image stamp may be from now'),
     ('planner', 'coma', f'decision maker: {" | ".join(PLANNER_NAMES)} (coma = trained actor from policy_path)'),
     ('policy_path', '', "policy artifact (.pt) for planner:=coma; '' = the shipped default policy"),
     ('encoder_path', '', 'ADR encoder artifact (.npz) for planner:=coma; default: the one recorded with the policy'),
@@ -102,13 +123,26 @@ class AgentNode(Node):
         self.comms_wait_timeout = float(p['comms_wait_timeout'])
         self.wait_for_comms = bool(p['wait_for_comms'])
         self.map_period = float(p['map_publish_period'])
+        self.mode = p['mode']
+        if self.mode not in ('lockstep', 'drivers'):
+            raise StartupError(f"mode {self.mode!r} is not 'lockstep' or 'drivers'")
+        self.drivers = self.mode == 'drivers'
         try:
             decider = make_decider(self.planner_name, self.mission, self.uav_id, p['policy_path'], p['encoder_path'])
             self.core = OnboardAgent(self.mission, self.uav_id, decider,
                                      lattice_tolerance=float(p['lattice_tolerance']),
-                                     max_patches=int(p['max_patches']))
+                                     max_patches=int(p['max_patches']), fuse_on_arrival=self.drivers)
+            self.cycle = WaypointCycle(self.core, CycleConfig(
+                arrival_tolerance=float(p['arrival_tolerance']), settle_time=float(p['settle_time']),
+                max_image_pose_skew=float(p['max_image_pose_skew']), waypoint_timeout=float(p['waypoint_timeout']),
+                max_waypoint_retries=int(p['max_waypoint_retries']), max_stamp_age=float(p['max_stamp_age']))) \
+                if self.drivers else None
         except (PolicyLoadError, ValueError) as error:
             raise StartupError(str(error)) from error
+        self._own_patches: list = []                 # (step, CellPatch) of every own measurement
+        self._record_complete = False
+        self.handled = {'poses': 0, 'images': 0, 'packets': 0}   # messages taken in (drivers bench)
+        self._decision_latencies: list[float] = []
         self.frame = f'uav{self.uav_id}/base_link'
         self.state = AgentStatus.STATE_STARTING
         self.message = ''
@@ -132,14 +166,15 @@ class AgentNode(Node):
         self.create_subscription(PoseStamped, 'pose', self.on_pose, qos.SENSOR)
         self.comms_sub = self.create_subscription(CommsPacket, 'comms/in', self.on_packet, qos.COMMS)
         self.create_subscription(MissionState, '/mission/state', self.on_mission_state, qos.LATCHED)
-        self.create_timer(0.05, self.on_tick)
-        self.create_timer(float(p['status_period']), self.publish_status)
+        self.create_timer(0.05, self.on_tick, clock=WALL_CLOCK)
+        self.create_timer(float(p['status_period']), self.publish_status, clock=WALL_CLOCK)
         self._camera_info_warned = False
         self._log_budget: dict[str, tuple[float, int]] = {}
         self.internal_errors = 0
         self._cpu_ready = 0.0
+        self._wall_ready = time.monotonic()
         self.get_logger().info(f'uav{self.uav_id}: planner {self.planner_name}, team of {self.mission.n_agents}, '
-                               f'budget {self.mission.budget}')
+                               f'budget {self.mission.budget}, {self.mode} mode')
 
     # ---- inputs ---------------------------------------------------------------------------------
     def _rejected(self, rejection: Rejected):
@@ -159,11 +194,14 @@ class AgentNode(Node):
     def on_image(self, msg: Image):
         if self._done_or_failed():
             return
+        self.handled['images'] += 1
         try:
             image = self.core.check_image(msg.height, msg.width, msg.encoding, msg.is_bigendian, msg.step, msg.data)
         except Rejected as rejection:
             return self._rejected(rejection)
         stamp = stamp_ns(msg.header.stamp)
+        if self.drivers:
+            return self._cycle_input(lambda now: self.cycle.on_image(stamp * 1e-9, image, now))
         if stamp <= self._last_measured_ns:
             return  # a resend of a measurement already taken
         self._images[stamp] = image
@@ -174,14 +212,20 @@ class AgentNode(Node):
     def on_pose(self, msg: PoseStamped):
         if self._done_or_failed():
             return
+        self.handled['poses'] += 1
         position = position_of(msg.pose)
+        stamp = stamp_ns(msg.header.stamp)
+        if self.drivers:
+            return self._cycle_input(lambda now: self.cycle.on_pose(stamp * 1e-9, position, msg.header.frame_id, now))
         try:
             self.core.check_pose(position, msg.header.frame_id)
+            if stamp < self._last_measured_ns:
+                self.core._reject(REJECTED_POSES, f'pose stamped {stamp} ns is older than the step already '
+                                                  f'measured ({self._last_measured_ns} ns)')
         except Rejected as rejection:
             return self._rejected(rejection)
-        stamp = stamp_ns(msg.header.stamp)
-        if stamp <= self._last_measured_ns:
-            return
+        if stamp == self._last_measured_ns:
+            return  # a resend of the measurement already taken
         self._poses[stamp] = position
         self._trim(self._poses)
         self._try_measure(stamp)
@@ -198,6 +242,7 @@ class AgentNode(Node):
     def on_packet(self, msg: CommsPacket):
         if self._done_or_failed():
             return
+        self.handled['packets'] += 1
         try:
             packet = packet_from_msg(msg)
         except Rejected as rejection:
@@ -207,7 +252,8 @@ class AgentNode(Node):
             self.core.receive(packet)
         except Rejected as rejection:
             return self._rejected(rejection)
-        self._try_decide()
+        if not self.drivers:
+            self._try_decide()
 
     @guarded
     def on_mission_state(self, msg: MissionState):
@@ -229,6 +275,52 @@ class AgentNode(Node):
     def _done_or_failed(self) -> bool:
         return self.state in (AgentStatus.STATE_DONE, AgentStatus.STATE_FAILED)
 
+    # ---- drivers mode: the waypoint cycle -----------------------------------------------------------
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _cycle_input(self, feed):
+        """Feed one input to the waypoint cycle and act on what it says (publish, log, finish)."""
+        if self.state == AgentStatus.STATE_STARTING:
+            return  # not ready yet: the sim does not start before every agent is
+        try:
+            out = feed(self._now())
+        except Rejected as rejection:
+            return self._rejected(rejection)
+        self._act(out)
+
+    def _act(self, out):
+        if out.packet is not None:
+            stamp = time_msg(int(round((out.goal_stamp if out.goal_stamp is not None else self._now()) * 1e9)))
+            self._step_stamp = stamp
+            self.comms_pub.publish(packet_msg(out.packet, stamp))
+            self._own_patches.extend((out.packet.step, patch) for patch in out.packet.patches)
+            self._decision_latencies.append(self.cycle.last_decision_latency_s)
+            self._path.poses.append(pose_stamped(out.packet.position, stamp))
+        if out.event:
+            self.message = out.event
+            self.get_logger().warning(out.event) if 'not reached' in out.event or 'holding' in out.event \
+                else self.get_logger().info(out.event)
+        if out.goal is not None:
+            stamp_s = out.goal_stamp if out.goal_stamp is not None else self._now()
+            self.goal_pub.publish(pose_stamped(out.goal, time_msg(int(round(stamp_s * 1e9)))))
+            if self.core.decisions:
+                self.last_action = self.core.decisions[-1].action
+        if out.finished:
+            if self.cycle.state == CycleState.HOLDING:
+                self.state = AgentStatus.STATE_FAILED
+                self._finish(failed=True)
+            else:
+                self._finish()
+            return
+        state = {CycleState.FLYING: AgentStatus.STATE_FLYING, CycleState.SETTLING: AgentStatus.STATE_FLYING,
+                 CycleState.CAPTURE: AgentStatus.STATE_PLANNING}.get(self.cycle.state, self.state)
+        if state != self.state or out.packet is not None:
+            self.state = state
+            if out.packet is not None and time.monotonic() - self._last_map_wall >= self.map_period:
+                self.publish_map()
+            self.publish_status()
+
     # ---- the step -------------------------------------------------------------------------------
     def _try_measure(self, stamp: int):
         if stamp not in self._images or stamp not in self._poses:
@@ -245,6 +337,7 @@ class AgentNode(Node):
         self._step_stamp = time_msg(stamp)
         packet = self.core.measure(position, image)
         self.comms_pub.publish(packet_msg(packet, self._step_stamp))
+        self._own_patches.extend((packet.step, patch) for patch in packet.patches)
         self.state = AgentStatus.STATE_PLANNING
         self._round_deadline = time.monotonic() + self.comms_wait_timeout
         self._path.poses.append(pose_stamped(position, self._step_stamp))
@@ -272,8 +365,12 @@ class AgentNode(Node):
         if self.state == AgentStatus.STATE_STARTING and self._ready():
             self.state = AgentStatus.STATE_WAITING
             self._cpu_ready = time.process_time()
+            self._wall_ready = time.monotonic()
             self.get_logger().info('ready')
             self.publish_status()
+        if self.drivers and self.state not in (AgentStatus.STATE_STARTING, AgentStatus.STATE_DONE,
+                                               AgentStatus.STATE_FAILED):
+            self._act(self.cycle.on_tick(self._now()))
         if self._round_deadline is not None and time.monotonic() > self._round_deadline:
             self.get_logger().warning(f'no round-end marker for step {self.core.step} within '
                                       f'{self.comms_wait_timeout:g} s: deciding with the packets received')
@@ -288,21 +385,40 @@ class AgentNode(Node):
             return False
         return True
 
-    def _finish(self):
-        self.state = AgentStatus.STATE_DONE
-        self.message = f'mission done: {self.core.step} steps'
-        if self.output_dir:
-            path = os.path.join(self.output_dir, f'uav{self.uav_id}.npz')
-            try:
-                cpu = {'cpu_s_startup': np.float64(self._cpu_ready),  # process CPU until ready
-                       'cpu_s_mission': np.float64(time.process_time() - self._cpu_ready)}
-                with atomic_write(path) as f:
-                    np.savez_compressed(f, **self.core.record(), **cpu)
-            except OSError as error:
-                self.get_logger().error(f'cannot write {path}: {error}')
+    def _finish(self, failed: bool = False):
+        if failed:
+            self.state = AgentStatus.STATE_FAILED
+        else:
+            self.state = AgentStatus.STATE_DONE
+            self.message = f'mission done: {self.core.step} steps'
+        self.write_record(complete=True)
         self.publish_map()
         self.publish_status()
         self.get_logger().info(f'{self.message}; fused {self.core.counts["fused_packets"]} teammate packets')
+
+    def write_record(self, complete: bool = False):
+        """uav<N>.npz in output_dir (atomic): belief, path, decisions, counters, own patches. At the end of
+        the mission, and on shutdown before it (complete=False) so that nothing collected is lost."""
+        if not self.output_dir or self._record_complete:
+            return
+        path = os.path.join(self.output_dir, f'uav{self.uav_id}.npz')
+        try:
+            extra = {'cpu_s_startup': np.float64(self._cpu_ready),  # process CPU until ready
+                     'cpu_s_mission': np.float64(time.process_time() - self._cpu_ready),
+                     'mode': np.str_(self.mode), 'complete': np.bool_(complete),
+                     'final_message': np.str_(self.message[:200]),
+                     'own_patch_step': np.asarray([s for s, _ in self._own_patches], np.int64),
+                     **pack_patches([p for _, p in self._own_patches], 'own_patch_'),
+                     'decision_latency_s': np.asarray(self._decision_latencies, np.float64),
+                     'wall_s_mission': np.float64(time.monotonic() - self._wall_ready),
+                     **{f'handled_{kind}': np.int64(count) for kind, count in self.handled.items()}}
+            if self.cycle is not None:
+                extra.update({name: np.int64(v) for name, v in self.cycle.counts.items()})
+            with atomic_write(path) as f:
+                np.savez_compressed(f, **self.core.record(), **extra)
+            self._record_complete = complete
+        except OSError as error:
+            self.get_logger().error(f'cannot write {path}: {error}')
 
     # ---- outputs --------------------------------------------------------------------------------
     def publish_map(self):
@@ -340,7 +456,8 @@ def main(args=None):
         print(f'agent_node: refusing to start: {error}', file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        if node is not None and node.state != AgentStatus.STATE_STARTING:
+            node.write_record()  # stopped before the end: keep what was collected
     finally:
         if node is not None:
             node.destroy_node()

@@ -19,6 +19,14 @@ same trajectory and a bit-identical belief map (tests/test_graph_parity.py). Ste
    action mask (bounds, teammates heard this step), the features and the planner or actor give the
    action and the goal node. At step `budget` there is nothing left to decide: the agent is done.
 
+Drivers mode (``fuse_on_arrival=True``: no sim, no relay, no rounds; the node's own clock and
+`waypoint_cycle.WaypointCycle` drive it): a valid teammate packet (step in 0 .. budget, deduplicated by
+(sender, sequence) over the whole mission, relay markers ignored) is fused into the belief as soon as
+it arrives, in arrival order, and kept as that sender's latest packet; `decide` fuses nothing more
+and treats a teammate as heard when its latest packet is for the previous step or later (its
+position masks the moves and feeds the observation). ros2_ws/src/uav_ipp_agent/test/test_waypoint_cycle.py
+checks this mode; the default (False) is the lock-step behaviour above, unchanged.
+
 Radio packets and their fusion are `packets.py` (one format for the agent, bag analysis and
 transition rebuilding).
 """
@@ -162,7 +170,7 @@ class OnboardAgent:
     """One UAV's per-step logic (module doc). Counters: `counts[name]` for name in COUNTERS."""
 
     def __init__(self, config: MissionConfig, agent_id: int, decider, *, lattice_tolerance: float = 0.5,
-                 max_patches: int = 4, future_steps: int = 2):
+                 max_patches: int = 4, future_steps: int = 2, fuse_on_arrival: bool = False):
         if not 0 <= agent_id < config.n_agents:
             raise ValueError(f'uav_id {agent_id} is not in 0 .. n_agents - 1 = {config.n_agents - 1}')
         self.config = config
@@ -175,6 +183,7 @@ class OnboardAgent:
         self.lattice_tolerance = lattice_tolerance
         self.max_patches = max_patches
         self.future_steps = future_steps
+        self.fuse_on_arrival = bool(fuse_on_arrival)
         max_side = float(self.camera.footprint_side(max(config.altitudes)))
         # Largest footprint in cells along one axis, plus rounding slack.
         self.max_patch_side = min(config.grid_size, int(math.ceil(max_side / config.cell_size)) + 2)
@@ -190,6 +199,9 @@ class OnboardAgent:
         self._closed_rounds: set[int] = set()
         self._recent_keys: dict[int, set[tuple[int, int]]] = {}
         self._last_increments: np.ndarray | None = None
+        # Drivers mode (fuse_on_arrival): every (sender, sequence) fused so far, and each sender's latest packet.
+        self._seen_keys: set[tuple[int, int]] = set()
+        self._latest: dict[int, TeamPacket] = {}
         # History, index = step: node and map entropy after fusing the step; decisions per step.
         self.node_history: list[np.ndarray] = []
         self.entropy_history: list[float] = []
@@ -282,20 +294,28 @@ class OnboardAgent:
     def receive(self, packet: TeamPacket) -> bool:
         """Buffer a teammate's packet (or take a relay round-end marker). False for a duplicate;
         raises Rejected (counted) for an unknown sender, a stale or far-future step, an oversized
-        or malformed packet."""
+        or malformed packet. With fuse_on_arrival the packet is fused at once (module doc), a
+        marker is ignored (False) and only a step outside 0 .. budget is out of window."""
         if packet.sender == RELAY_SENDER_ID:
+            if self.fuse_on_arrival:
+                return False
             self.close_round(packet.step)
             return True
         if not 0 <= packet.sender < self.config.n_agents or packet.sender == self.agent_id:
             self._reject(REJECTED_PACKETS, f'packet from unknown sender {packet.sender} '
                                            f'(team 0..{self.config.n_agents - 1}, self {self.agent_id})')
-        expected = self.step + 1 if self._decided else self.step  # oldest step whose patches are still fused
-        if packet.step < expected:
-            self._reject(REJECTED_PACKETS, f'stale packet from {packet.sender} for step {packet.step} '
-                                           f'(step {expected - 1} is decided)')
-        if packet.step > expected + self.future_steps:
-            self._reject(REJECTED_PACKETS, f'packet from {packet.sender} for step {packet.step} is too far ahead '
-                                           f'of step {expected}')
+        if self.fuse_on_arrival:
+            if not 0 <= packet.step <= self.config.budget:
+                self._reject(REJECTED_PACKETS, f'packet from {packet.sender} for step {packet.step} is outside '
+                                               f'the mission (steps 0..{self.config.budget})')
+        else:
+            expected = self.step + 1 if self._decided else self.step  # oldest step whose patches are still fused
+            if packet.step < expected:
+                self._reject(REJECTED_PACKETS, f'stale packet from {packet.sender} for step {packet.step} '
+                                               f'(step {expected - 1} is decided)')
+            if packet.step > expected + self.future_steps:
+                self._reject(REJECTED_PACKETS, f'packet from {packet.sender} for step {packet.step} is too far '
+                                               f'ahead of step {expected}')
         if len(packet.patches) > self.max_patches:
             self._reject(REJECTED_PACKETS, f'oversized packet from {packet.sender}: {len(packet.patches)} patches '
                                            f'(at most {self.max_patches})')
@@ -309,10 +329,24 @@ class OnboardAgent:
         except Rejected as rejection:
             self._reject(REJECTED_PACKETS, f'packet from {packet.sender}: sender {rejection}')
         key = (packet.sender, packet.sequence)
+        if self.fuse_on_arrival:
+            return self._fuse_on_arrival(key, packet)
         if key in self._pending.get(packet.step, {}) or any(key in keys for keys in self._recent_keys.values()):
             self.counts[DUPLICATE_PACKETS] += 1
             return False
         self._pending.setdefault(packet.step, {})[key] = packet
+        return True
+
+    def _fuse_on_arrival(self, key: tuple[int, int], packet: TeamPacket) -> bool:
+        if key in self._seen_keys:
+            self.counts[DUPLICATE_PACKETS] += 1
+            return False
+        self._seen_keys.add(key)
+        fuse_patches(self.belief.stack, 0, packet.patches)
+        self.counts[FUSED_PACKETS] += 1
+        latest = self._latest.get(packet.sender)
+        if latest is None or packet.step >= latest.step:
+            self._latest[packet.sender] = packet
         return True
 
     def close_round(self, step: int) -> None:
@@ -360,11 +394,22 @@ class OnboardAgent:
         stack, own, bounds, known = self.belief.stack, self.own_bounds, team_bounds[0], team_known[0]
         return AgentObservation(planes, mask.copy(), lambda: map_channels(stack, 0, own, bounds, known))
 
+    def fresh_teammates(self) -> dict[int, TeamPacket]:
+        """Drivers mode: the teammates heard now (sender -> latest packet, for step >= self.step - 1)."""
+        return {s: p for s, p in sorted(self._latest.items()) if p.step >= self.step - 1}
+
+    def _close_step_on_arrival(self) -> dict[int, TeamPacket]:
+        # Drivers mode: the patches are already fused on arrival; close the step like fuse_round does.
+        self._decided = True
+        self.node_history.append(self.node.copy())
+        self.entropy_history.append(self.mean_entropy_nats())
+        return self.fresh_teammates()
+
     def decide(self) -> Decision | None:
-        """Fuse the round and pick the next move; None when the budget is spent (agent done)."""
+        """Fuse the round (lock-step mode) and pick the next move; None when the budget is spent (agent done)."""
         if self._decided:
             raise RuntimeError(f'decide() with no undecided step (step {self.step})')
-        heard = self.fuse_round()
+        heard = self._close_step_on_arrival() if self.fuse_on_arrival else self.fuse_round()
         if self.remaining <= 0:
             return None
         teammate_nodes = {s: tuple(int(v) for v in snap_to_lattice(self.lattice, p.position, self.config.area_size,

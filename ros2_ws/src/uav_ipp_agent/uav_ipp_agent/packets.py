@@ -94,3 +94,27 @@ def fuse_patches(stack: BeliefStack, map_index: int, patches: Iterable[CellPatch
         stack.apply(np.array([map_index]), fp, increments[None])
         fused += 1
     return fused
+
+
+def pack_patches(patches: Iterable[CellPatch], prefix: str = 'patch_') -> dict[str, np.ndarray]:
+    """Flat arrays of a list of patches, for an .npz record (`unpack_patches` is the inverse)."""
+    patches = list(patches)
+    return {f'{prefix}origin': np.asarray([(p.row0, p.col0) for p in patches], np.int64).reshape(-1, 2),
+            f'{prefix}shape': np.asarray([p.codes.shape for p in patches], np.int64).reshape(-1, 2),
+            f'{prefix}scale': np.asarray([p.scale for p in patches], np.float64),
+            f'{prefix}codes': (np.concatenate([p.codes.reshape(-1) for p in patches]).astype(np.int8)
+                               if patches else np.zeros(0, np.int8))}
+
+
+def unpack_patches(record, prefix: str = 'patch_') -> list[CellPatch]:
+    """The patches `pack_patches` stored in `record` (a mapping of arrays); [] when it has none."""
+    if f'{prefix}codes' not in record:
+        return []
+    codes, patches, offset = np.asarray(record[f'{prefix}codes'], np.int8), [], 0
+    for (row0, col0), (rows, cols), scale in zip(record[f'{prefix}origin'], record[f'{prefix}shape'],
+                                                 record[f'{prefix}scale']):
+        size = int(rows) * int(cols)
+        patches.append(CellPatch(int(row0), int(col0), codes[offset:offset + size].reshape(int(rows), int(cols)),
+                                 float(scale)))
+        offset += size
+    return patches

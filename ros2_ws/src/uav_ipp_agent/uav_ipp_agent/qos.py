@@ -15,6 +15,7 @@ This and the `*_node.py` modules are the only places in the packages that import
 | STATUS_WATCH     | subscriptions that must see every status change, not only the last |
 | CLOCK            | /clock                                                           |
 | TRANSITIONS      | /train/transitions (a whole team step arrives at once)            |
+| TF, TF_STATIC    | /tf and /tf_static, as tf2_ros broadcasters offer them            |
 """
 from __future__ import annotations
 
@@ -35,3 +36,5 @@ LATCHED = _reliable(1, latched=True)
 STATUS_WATCH = _reliable(10, latched=True)
 CLOCK = _reliable(10)
 TRANSITIONS = _reliable(1000)
+TF = _reliable(100)
+TF_STATIC = _reliable(1, latched=True)

@@ -14,6 +14,10 @@ delivery puts it after every forwarded packet of the round: the agent then knows
 (uav_ipp_agent.onboard). Packets forwarded as raw CDR bytes, unchanged. Packets for a closed round
 (late), from a UAV that is not live, or whose sender_id does not match their topic are dropped and
 counted. Counters and packet sizes are written to record_path (JSON) when the mission ends.
+
+With `mode:=drivers` (the sim in drivers mode, where UAVs are at different steps at any moment) there
+are no rounds and no markers: every packet is forwarded as it arrives, to the live teammates in range of
+the latest /ground_truth/poses (one link-failure draw per packet), with the same drop and latency.
 """
 from __future__ import annotations
 
@@ -26,6 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseArray
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -39,11 +45,15 @@ from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, mark
 from .comms_model import CommsModel
 from .world import mission_rngs, relay_drop_rng
 
+# Timers run on the steady clock: with use_sim_time the ROS clock stands still until the sim starts it.
+WALL_CLOCK = RosClock(clock_type=ClockType.STEADY_TIME)
+
 PARAMETERS = (
     ('drop_probability', 0.0, 'probability that one (sender, receiver) delivery is lost, on top of the range model'),
     ('latency', 0.0, 's each forwarded packet is delayed'),
     ('round_timeout', 2.0, 's after the first packet of a step after which its round closes anyway'),
     ('record_path', '', 'if set, write the relay counters and packet sizes there (JSON) at the end'),
+    ('mode', 'lockstep', 'lockstep: per-step rounds closed by a marker | drivers: forward every packet at once'),
 )
 
 
@@ -71,6 +81,11 @@ class CommsRelayNode(Node):
         self.latency = max(float(p['latency']), 0.0)
         self.round_timeout = float(p['round_timeout'])
         self.record_path = p['record_path']
+        self.mode = p['mode']
+        if self.mode not in ('lockstep', 'drivers'):
+            raise MissionConfigError(f"mode: {self.mode!r} is not 'lockstep' or 'drivers'")
+        self.latest_poses: np.ndarray | None = None
+        self.latest_state: MissionState | None = None
         self.comms = CommsModel(self.mission, mission_rngs(self.mission.seed)['comms'])
         self.drop_rng = relay_drop_rng(self.mission.seed)
         n = self.mission.n_agents
@@ -91,13 +106,18 @@ class CommsRelayNode(Node):
                                      qos.COMMS, raw=True)
         self.create_subscription(MissionState, 'mission/state', self.on_state, qos.LATCHED)
         self.create_subscription(PoseArray, 'ground_truth/poses', self.on_poses, qos.LATCHED)
-        self.create_timer(0.02, self.on_tick)
+        self.create_timer(0.02, self.on_tick, clock=WALL_CLOCK)
         self.get_logger().info(f'relaying {n} UAVs: range {self.mission.comms.range:g} m, link failure '
                                f'{self.mission.comms.failure_rate:g}, drop {self.drop_probability:g}, '
                                f'latency {self.latency:g} s')
 
     # ---- inputs ---------------------------------------------------------------------------------
     def on_state(self, msg: MissionState):
+        self.latest_state = msg
+        if self.mode == 'drivers':
+            if msg.phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED):
+                self.write_record()
+            return
         stamp = stamp_ns(msg.header.stamp)
         self.states[stamp] = msg
         self._try_close_stamp(stamp)
@@ -105,8 +125,12 @@ class CommsRelayNode(Node):
             self.write_record()
 
     def on_poses(self, msg: PoseArray):
+        positions = np.array([position_of(p) for p in msg.poses], dtype=np.float64).reshape(-1, 3)
+        self.latest_poses = positions
+        if self.mode == 'drivers':
+            return
         stamp = stamp_ns(msg.header.stamp)
-        self.poses[stamp] = np.array([position_of(p) for p in msg.poses], dtype=np.float64).reshape(-1, 3)
+        self.poses[stamp] = positions
         self._try_close_stamp(stamp)
 
     def on_packet(self, topic_sender: int, data: bytes):
@@ -123,6 +147,11 @@ class CommsRelayNode(Node):
             self.get_logger().warning(f'packet on /uav{topic_sender}/comms/out claims sender {msg.sender_id}: dropped')
             return
         step = int(msg.mission_step)
+        if self.mode == 'drivers':
+            self.packet_bytes.append(len(data))
+            self.step_bytes[step] = self.step_bytes.get(step, 0) + len(data)
+            self._forward_now(topic_sender, data, now)
+            return
         if step in self.closed_steps:
             self.counts['late'] += 1
             self.get_logger().warning(f'late packet from uav{topic_sender} for closed step {step}: dropped')
@@ -134,6 +163,35 @@ class CommsRelayNode(Node):
             rnd = self.rounds[step] = Round(step, stamp_ns(msg.header.stamp), now)
         rnd.packets.append((topic_sender, data, now))
         self._try_close(rnd)
+
+    def _forward_now(self, sender: int, data: bytes, arrival: float):
+        """Drivers mode: forward one packet to the live teammates in range now (no rounds, no markers)."""
+        n = self.mission.n_agents
+        positions = self.latest_poses
+        live = sorted(self.latest_state.live_agents) if self.latest_state is not None else list(range(n))
+        if sender not in live:
+            self.counts['not_live'] += 1
+            return
+        if positions is None or positions.shape[0] != n:
+            self.counts['out_of_range'] += n - 1
+            self._warn_no_poses()
+            return
+        links = self.comms.links(positions)
+        for receiver in live:
+            if receiver == sender:
+                continue
+            if not links[sender, receiver]:
+                self.counts['out_of_range'] += 1
+            elif self.drop_probability > 0 and self.drop_rng.random() < self.drop_probability:
+                self.counts['dropped'] += 1
+            else:
+                self._enqueue(arrival + self.latency, receiver, data)
+        self._deliver()
+
+    def _warn_no_poses(self):
+        if not getattr(self, '_warned_no_poses', False):
+            self._warned_no_poses = True
+            self.get_logger().error('no /ground_truth/poses yet: packets cannot be range-checked and are dropped')
 
     # ---- rounds ---------------------------------------------------------------------------------
     def _try_close_stamp(self, stamp: int):

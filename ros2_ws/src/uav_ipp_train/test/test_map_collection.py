@@ -12,8 +12,8 @@ from ament_index_python.packages import get_package_prefix
 
 from uav_ipp_agent.encoders import EncoderArtifactError, load_map_encoder
 from uav_ipp_agent.features import MAP_CHANNELS
-from uav_ipp_train.adr.fit_encoder_cli import main as fit_main
 from uav_ipp_train.adr.collect_maps_cli import main as collect_main
+from uav_ipp_train.adr.fit_encoder_cli import main as fit_main
 from uav_ipp_train.adr.map_collection import plan_missions, scenario_variants
 from uav_ipp_train.adr.map_dataset import MapDataset, collect_maps, synthetic_map_source
 from uav_ipp_train.adr.select_encoder_cli import main as select_main

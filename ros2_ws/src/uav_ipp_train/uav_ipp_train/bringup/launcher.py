@@ -37,7 +37,7 @@ from typing import Iterator
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
 from uav_ipp_agent.atomic_files import atomic_write
-from uav_ipp_agent.mission import MissionConfig, apply_overrides, load_mission
+from uav_ipp_agent.mission import MissionConfig, MissionConfigError, apply_overrides, load_mission
 
 DOMAIN_LEASE_DIR = pathlib.Path(tempfile.gettempdir()) / 'uav-ipp-ros-domains'
 
@@ -89,6 +89,8 @@ class GraphOptions:
     min_step_period: float = 0.0  # wall s per step at least (0: as fast as the agents answer)
     extra_subscribers: int = 0    # observers (the bag recorder) the sim waits for before it starts
     output_dir: str = ''          # run folder: records are written there when set
+    mode: str = 'lockstep'        # lockstep | drivers (sim_node streams like real drivers; docs/drivers.md)
+    real_time_factor: float = 4.0  # drivers mode: sim seconds per wall second
 
 
 @dataclass(frozen=True)
@@ -106,17 +108,30 @@ class NodeSpec:
 def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec]:
     """The processes of one mission: sim, relay, one agent per UAV (the launch file uses this too)."""
     out = options.output_dir
-    sim = {'goal_timeout': options.goal_timeout, 'startup_timeout': options.startup_timeout,
+    if options.mode not in ('lockstep', 'drivers'):
+        raise MissionConfigError(f"mode: {options.mode!r} is not 'lockstep' or 'drivers'")
+    drivers = options.mode == 'drivers'
+    sim = {'mode': options.mode, 'goal_timeout': options.goal_timeout, 'startup_timeout': options.startup_timeout,
            'min_step_period': options.min_step_period, 'extra_subscribers': options.extra_subscribers}
-    relay = {'drop_probability': options.drop_probability, 'latency': options.latency,
+    relay = {'mode': options.mode, 'drop_probability': options.drop_probability, 'latency': options.latency,
              'round_timeout': options.round_timeout}
+    if drivers:
+        sim['real_time_factor'] = options.real_time_factor
+        # a goal answers an image; under load it reaches the sim a while later: two wall seconds, in sim seconds
+        sim['max_goal_age'] = 2.0 * max(1.0, float(options.real_time_factor))
+        relay['use_sim_time'] = True
     if out:
         sim['record_path'] = os.path.join(out, 'mission_record.npz')
         relay['record_path'] = os.path.join(out, 'comms.json')
     specs = [NodeSpec('sim', 'uav_ipp_sim', 'sim_node', 'sim', '', sim),
              NodeSpec('comms_relay', 'uav_ipp_sim', 'comms_relay', 'comms_relay', '', relay)]
     for i in range(config.n_agents):
-        agent = {'uav_id': i, 'planner': options.planner, 'comms_wait_timeout': options.comms_wait_timeout}
+        agent = {'uav_id': i, 'planner': options.planner, 'comms_wait_timeout': options.comms_wait_timeout,
+                 'mode': options.mode}
+        if drivers:
+            agent['use_sim_time'] = True  # the agent's clock is the sim's /clock, as on a real UAV's drivers
+            # /clock reaches a busy agent late: tolerate one wall second of it, in sim seconds
+            agent['max_stamp_age'] = max(1.0, float(options.real_time_factor))
         if options.policy_path:
             agent['policy_path'] = options.policy_path
         if options.encoder_path:

@@ -70,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--run-dir', default='', help='exact run folder (default: runs/<time>-seed<k>-<planner>)')
     parser.add_argument('--domain-id', type=int, default=None,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free one leased for the run)')
+    parser.add_argument('--mode', choices=('lockstep', 'drivers'), default='lockstep',
+                        help='lockstep (one image per step) or drivers (pose and camera streams, kinematics, TF; '
+                             'docs/drivers.md)')
+    parser.add_argument('--real-time-factor', type=float, default=4.0,
+                        help='drivers mode: sim seconds per wall second (default 4)')
     parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
     parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
     return parser
@@ -114,10 +119,10 @@ def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> i
                            goal_timeout=args.goal_timeout, round_timeout=args.round_timeout,
                            comms_wait_timeout=args.comms_wait_timeout, startup_timeout=args.startup_timeout,
                            min_step_period=args.min_step_period, extra_subscribers=1 if args.record else 0,
-                           output_dir=str(run_dir))
+                           output_dir=str(run_dir), mode=args.mode, real_time_factor=args.real_time_factor)
     launcher = MissionLauncher(run_dir, str(run_mission_file), mission_graph(config, options), domain_id, args.record)
     print(f'mission: {config.n_agents} UAVs, seed {config.seed}, scenario {config.scenario.name}, planner '
-          f'{args.planner}, budget {config.budget}; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}', flush=True)
+          f'{args.planner}, budget {config.budget}, {args.mode} mode; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}', flush=True)
     code = None
     try:
         launcher.start()

@@ -1,9 +1,14 @@
-"""The report of one graph mission's run folder (see mission_launcher): metrics.json and report.png.
+"""The report of one graph mission's run folder (see bringup/launcher.py): metrics.json and report.png.
 
 Metrics (uav_ipp_sim.metrics) of the fused global map (every UAV's measurements, as the in-process
 env's global map) and of each UAV's own belief, against the ground truth in the sim's record; the
 ROI entropy after every step; wall times (start-up, mission), per-step latency (step published -> all
 goal poses received), comms volume, and CPU / RSS of every process.
+
+In lock-step the sim fuses the global map itself. In drivers mode the sim streams frames and cannot know
+which of them the agents measured, so the global map is rebuilt here from every agent's own measurement
+patches (its record's `own_patch_*`, the packets it sent), fused step by step with the agents' own fusion
+(`uav_ipp_agent.packets.fuse_patches`); for two-valued accuracy images that quantization is exact.
 """
 from __future__ import annotations
 
@@ -14,7 +19,10 @@ import pathlib
 import numpy as np
 
 from uav_ipp_agent.atomic_files import atomic_write
-from uav_ipp_agent.belief import probability
+from uav_ipp_agent.belief import TOTAL_INTEREST_ENTROPY, BeliefStack, probability
+from uav_ipp_agent.lattice import Lattice
+from uav_ipp_agent.mission import MissionConfigError, load_mission
+from uav_ipp_agent.packets import fuse_patches, unpack_patches
 from uav_ipp_sim.metrics import mission_metrics
 
 AGENT_COUNTERS = ('rejected_images', 'rejected_poses', 'rejected_packets', 'fused_packets', 'duplicate_packets')
@@ -35,7 +43,47 @@ def load_run(run_dir) -> dict:
     for key, name in (('comms', 'comms.json'), ('processes', 'processes.json')):
         if (run_dir / name).is_file():
             run[key] = json.loads((run_dir / name).read_text())
+    if str(run['mission'].get('mode', 'lockstep')) == 'drivers':
+        try:
+            config = load_mission(run_dir / 'mission.yaml')
+        except MissionConfigError:
+            config = load_mission(None).replace(grid_size=int(run['mission']['truth'].shape[0]))
+        run['mission'].update(team_map_from_agents(run['mission'], run['agents'], config))
     return run
+
+
+def team_map_from_agents(mission: dict, agents: dict, config) -> dict:
+    """Drivers mode: the global map, covered cells, ROI entropy per step and measurement positions
+    (T + 1, N, 3) from the agents' own measurement patches (module doc)."""
+    stack = BeliefStack(config, 1, pool_shape=None, n_interest_slots=1)
+    stack.map_interest[0] = 0
+    stack.set_interest(0, mission['interest'], refresh=False)
+    stack.reset()
+    seen = np.zeros(mission['truth'].shape, dtype=bool)
+    by_step: dict[int, list] = {}
+    for record in agents.values():
+        steps = np.asarray(record.get('own_patch_step', np.zeros(0)), np.int64)
+        for step, patch in zip(steps, unpack_patches(record, 'own_patch_')):
+            by_step.setdefault(int(step), []).append(patch)
+    interest_entropy = []
+    for step in range(max(by_step, default=-1) + 1):
+        for patch in by_step.get(step, []):
+            fuse_patches(stack, 0, [patch])
+            seen[patch.row0:patch.row0 + patch.codes.shape[0], patch.col0:patch.col0 + patch.codes.shape[1]] = True
+        interest_entropy.append(float(stack.totals[0, TOTAL_INTEREST_ENTROPY]))
+    lattice = Lattice.from_config(config)
+    n = int(mission['n_agents'])
+    length = max([len(r['nodes']) for r in agents.values()] + [1])
+    positions = np.repeat(np.asarray(mission['start_positions'], np.float64)[None], length, axis=0)
+    for uav, record in agents.items():
+        nodes = np.asarray(record['nodes'], np.int64).reshape(-1, 3)
+        if len(nodes) and uav < n:
+            path = lattice.position(nodes)
+            positions[:len(path), uav] = path
+            positions[len(path):, uav] = path[-1]
+    return {'global_logodds': stack.logodds[0].copy(), 'seen': seen,
+            'interest_entropy': np.asarray(interest_entropy, np.float64), 'rewards': np.zeros(0),
+            'positions': positions}
 
 
 def _percentiles(values) -> dict:
