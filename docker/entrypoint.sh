@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# Source ROS, the project's venv and workspace, then run the given command (e.g. `ros2 run ...`).
+# The workspace (venv, ROS prefix, built packages: scripts/env.sh) and every package's executables on PATH,
+# then the given command, e.g. `agent_node --ros-args -r __ns:=/uav0 -p uav_id:=0`.
 set -e
-source /opt/ros/jazzy/setup.bash
-source /opt/uav_ipp/venv/bin/activate
-source /opt/uav_ipp/ros2_ws/install/setup.bash
+source /opt/uav_ipp/scripts/env.sh
+for dir in /opt/uav_ipp/ros2_ws/install/*/lib/*/; do PATH="$dir:$PATH"; done
+export PATH
+# env.sh keeps discovery on loopback; a mission across hosts sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET.
+export ROS_AUTOMATIC_DISCOVERY_RANGE=${UAV_IPP_DISCOVERY_RANGE:-LOCALHOST}
 exec "$@"

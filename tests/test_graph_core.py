@@ -197,13 +197,33 @@ def test_graph_has_one_agent_per_uav_with_its_namespace():
 
 
 def test_launch_file_builds_the_launcher_graph():
-    """launch is not installed here: check the launch file's structure (it must reuse mission_graph)."""
+    """launch is not installed here, so the launch file itself runs only on a full ROS install. Its node list
+    comes from the same functions as the `mission` launcher's: with default arguments both give the same
+    processes, parameters and command lines, and the defaults agree (the agent's own default planner, coma)."""
+    from uav_ipp_train.bringup import mission_cli
+    from uav_ipp_train.bringup.launcher import LAUNCH_ARGUMENTS, graph_options_from_arguments, launch_argument_defaults
     path = REPO / 'ros2_ws/src/uav_ipp_train/launch/mission.launch.py'
     tree = ast.parse(path.read_text())
     names = {node.id for node in ast.walk(tree) if isinstance(node, ast.Name)}
     functions = {node.name for node in tree.body if isinstance(node, ast.FunctionDef)}
     assert 'generate_launch_description' in functions
-    assert {'mission_graph', 'GraphOptions', 'OnProcessExit', 'Shutdown', 'Node'} <= names
+    assert {'mission_graph', 'graph_options_from_arguments', 'launch_argument_defaults', 'OnProcessExit',
+            'Shutdown', 'Node'} <= names
+    config = small_config(n_agents=3)
+    cli_args = mission_cli.build_parser().parse_args([])
+    from_cli = mission_cli.graph_options(cli_args, '/tmp/run')
+    from_launch = graph_options_from_arguments({**launch_argument_defaults(), 'output_dir': '/tmp/run'})
+    assert from_cli == from_launch and from_cli.planner == 'coma'
+    cli_specs, launch_specs = mission_graph(config, from_cli), mission_graph(config, from_launch)
+    assert cli_specs == launch_specs
+    assert [node_command(s, 'm.yaml') for s in cli_specs] == [node_command(s, 'm.yaml') for s in launch_specs]
+    drivers = {**launch_argument_defaults(), 'mode': 'drivers', 'real_time_factor': '2.5'}
+    assert mission_graph(config, graph_options_from_arguments(drivers)) == \
+        mission_graph(config, mission_cli.graph_options(
+            mission_cli.build_parser().parse_args(['--mode', 'drivers', '--real-time-factor', '2.5']), ''))
+    assert set(launch_argument_defaults()) == set(LAUNCH_ARGUMENTS)
+    with pytest.raises(MissionConfigError, match='latency'):
+        graph_options_from_arguments({'latency': 'soon'})
 
 
 def test_agent_node_never_touches_ground_truth():

@@ -10,8 +10,9 @@ PROBE = pathlib.Path(__file__).parent / 'graph_probe.py'
 
 
 def start_mission(run_dir, ros_env, overrides, *extra):
+    planner = [] if '--planner' in extra else ['--planner', 'greedy']  # fast to start; tests pick coma explicitly
     command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
-               '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *extra]
+               '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *planner, *extra]
     for item in overrides:
         command += ['--set', item]
     return subprocess.Popen(command, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

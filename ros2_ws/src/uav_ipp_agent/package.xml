@@ -9,6 +9,8 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
@@ -17,13 +19,16 @@
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-opencv</exec_depend>
-  <exec_depend>python3-sklearn</exec_depend>
-  <exec_depend>python3-pytorch-pip</exec_depend>
-
+  <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-numba</exec_depend>
 
+  <!-- pip-only: Python libraries with no rosdep key (pip, pinned in requirements/python.txt):
+       llvmlite
+  -->
+
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-opencv</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -14,6 +14,7 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>uav_ipp_msgs</exec_depend>
   <exec_depend>uav_ipp_agent</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

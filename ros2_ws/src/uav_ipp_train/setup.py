@@ -26,6 +26,7 @@ setup(
             'evaluate = uav_ipp_train.learning.evaluate_cli:main',
             'experiments = uav_ipp_train.learning.experiments_cli:main',
             'train_offline = uav_ipp_train.learning.train_offline_cli:main',
+            'trainer = uav_ipp_train.learning.trainer_node:main',
             # adr/
             'collect_maps = uav_ipp_train.adr.collect_maps_cli:main',
             'fit_encoder = uav_ipp_train.adr.fit_encoder_cli:main',

@@ -246,6 +246,7 @@ class ActorPolicy:
                                  f'{self.spec.encoder_output_shape}')
         self.encoder = encoder if self.spec.encoder_kind != 'none' else None
         self.info = dict(info or {})
+        self.encoder_path: str | None = None   # the encoder artifact it was loaded with (ADR policies)
 
     @property
     def uses_map_channels(self) -> bool:
@@ -317,7 +318,9 @@ class ActorPolicy:
             if tuple(encoder.output_shape) != spec.encoder_output_shape:
                 raise PolicyArtifactError(f'encoder artifact {encoder_file} outputs {encoder.output_shape}, policy '
                                           f'{path} expects {spec.encoder_output_shape}')
-        return cls(network, encoder, artifact.get('info'))
+        policy = cls(network, encoder, artifact.get('info'))
+        policy.encoder_path = str(encoder_file) if encoder is not None else None
+        return policy
 
 
 # ---- artifact ---------------------------------------------------------------------------------------

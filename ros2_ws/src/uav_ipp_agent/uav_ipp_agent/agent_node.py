@@ -173,8 +173,9 @@ class AgentNode(Node):
         self.internal_errors = 0
         self._cpu_ready = 0.0
         self._wall_ready = time.monotonic()
-        self.get_logger().info(f'uav{self.uav_id}: planner {self.planner_name}, team of {self.mission.n_agents}, '
-                               f'budget {self.mission.budget}, {self.mode} mode')
+        policy = f' ({p["policy_path"] or "the shipped policy"})' if self.planner_name == 'coma' else ''
+        self.get_logger().info(f'uav{self.uav_id}: planner {self.planner_name}{policy}, team of '
+                               f'{self.mission.n_agents}, budget {self.mission.budget}, {self.mode} mode')
 
     # ---- inputs ---------------------------------------------------------------------------------
     def _rejected(self, rejection: Rejected):

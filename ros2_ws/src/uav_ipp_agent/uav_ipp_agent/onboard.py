@@ -418,6 +418,7 @@ class OnboardAgent:
         mask = action_mask(self.lattice, self.node, list(teammate_nodes.values()))
         observation = self.observation(heard, mask)
         self.observations.append(observation.planes)
+        self.last_observation = observation      # its map channels feed an ADR encoder (trainer replay)
         probabilities = None
         if isinstance(self.decider, ActorPlanner):
             action, probabilities = self.decider.act_observed(observation)

@@ -5,8 +5,11 @@ comms_relay and one agent_node per UAV in /uavN, all reading the same mission YA
 when the sim ends the mission. Pass output_dir:=<folder> to get the records; the launcher's report
 is then `uav_ipp_train.bringup.mission_report.write_report(<folder>)`.
 
-Arguments: mission (YAML, default: the shipped one), planner, policy_path, encoder_path,
-drop_probability, latency, goal_timeout, min_step_period (e.g. 1.0 to follow it in RViz), output_dir.
+Arguments (`uav_ipp_train.bringup.launcher.LAUNCH_ARGUMENTS`, defaults as the `mission` launcher's):
+mission (YAML, default: the shipped one), planner (coma), policy_path, encoder_path, drop_probability,
+latency, goal_timeout, round_timeout, comms_wait_timeout, startup_timeout, min_step_period (e.g. 1.0 to
+follow it in RViz), output_dir, mode (lockstep | drivers), real_time_factor. This file runs only on a full
+ROS 2 install (`launch`, `launch_ros`); without one, the `mission` launcher starts the same processes.
 """
 import os
 
@@ -19,29 +22,22 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from uav_ipp_agent.mission import load_mission
-from uav_ipp_train.bringup.launcher import GraphOptions, mission_graph
+from uav_ipp_train.bringup.launcher import (
+    default_mission_file,
+    graph_options_from_arguments,
+    launch_argument_defaults,
+    mission_graph,
+)
 
-ARGUMENTS = {
-    'mission': os.path.join(get_package_share_directory('uav_ipp_agent'), 'config', 'mission.yaml'),
-    'planner': GraphOptions.planner,
-    'policy_path': GraphOptions.policy_path,
-    'encoder_path': GraphOptions.encoder_path,
-    'drop_probability': str(GraphOptions.drop_probability),
-    'latency': str(GraphOptions.latency),
-    'goal_timeout': str(GraphOptions.goal_timeout),
-    'min_step_period': str(GraphOptions.min_step_period),
-    'output_dir': GraphOptions.output_dir,
-}
+ARGUMENTS = launch_argument_defaults()   # the `mission` launcher's defaults: one definition for both
+ARGUMENTS['mission'] = os.path.join(get_package_share_directory('uav_ipp_agent'), 'config', 'mission.yaml')
 
 
 def _graph(context):
     value = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
-    mission_file = value['mission']
+    mission_file = value['mission'] or default_mission_file()
     config = load_mission(mission_file)
-    options = GraphOptions(planner=value['planner'], policy_path=value['policy_path'],
-                           encoder_path=value['encoder_path'], drop_probability=float(value['drop_probability']),
-                           latency=float(value['latency']), goal_timeout=float(value['goal_timeout']),
-                           min_step_period=float(value['min_step_period']), output_dir=value['output_dir'])
+    options = graph_options_from_arguments(value)
     actions = []
     for spec in mission_graph(config, options):
         node = Node(package=spec.package, executable=spec.executable, name=spec.node_name,

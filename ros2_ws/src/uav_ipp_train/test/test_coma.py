@@ -17,6 +17,7 @@ from uav_ipp_agent.actor import (
     ActorArchitecture,
     ActorInputSpec,
     ActorNetwork,
+    actor_inputs,
     bounded_policy,
     policy_entropy,
     sample_actions,
@@ -314,3 +315,74 @@ def test_egocentric_window_recentres_the_world_maps_on_each_uav():
                 r, c = int(row[k]) + dr, int(col[k]) + dc
                 expected = planes[k, 3:7, r, c] if 0 <= r < 11 and 0 <= c < 11 else torch.zeros(4)
                 torch.testing.assert_close(window[k, :, 5 + dr, 5 + dc], expected)
+
+
+# ---- gradient clipping and the entropy bonus ----------------------------------------------------------
+
+def flat_parameters(module):
+    return torch.cat([p.detach().reshape(-1) for p in module.parameters()]).clone()
+
+
+def test_update_clips_the_critic_and_actor_gradient_norms():
+    """Defect: clip_grad_norm_ dropped (or given no real limit) for the critic or the actor. With plain SGD
+    (no momentum) and one step each, the parameters move by exactly lr * min(raw norm, grad_norm_clip)."""
+    rng = np.random.default_rng(0)
+    batch = tiny_batch(rng)
+    batch.rewards = batch.rewards * 1e4                      # huge TD errors: raw critic gradients far above the limit
+    clip, lr = 1.0, 1e-2
+    learner = make_learner(optimizer='sgd', momentum=0.0, actor_lr=lr, critic_lr=lr, grad_norm_clip=clip,
+                           data_passes=1, batch_size=10_000)  # one critic step, one actor step
+    with torch.no_grad():                                   # Q spread of thousands: huge actor gradients too
+        learner.critic.head[-1].weight.mul_(1e4)
+    critic_before, actor_before = flat_parameters(learner.critic), flat_parameters(learner.actor)
+    stats = learner.update(batch, eps=0.1, rng=np.random.default_rng(0))
+    assert stats['critic_grad_norm'] > 10 * clip and stats['actor_grad_norm'] > 10 * clip  # raw norms (pre-clip)
+    critic_step = float((flat_parameters(learner.critic) - critic_before).norm())
+    actor_step = float((flat_parameters(learner.actor) - actor_before).norm())
+    assert critic_step == pytest.approx(lr * clip, rel=1e-3)
+    assert actor_step == pytest.approx(lr * clip, rel=1e-3)
+
+
+def test_entropy_bonus_is_subtracted_from_the_actor_loss():
+    """Defect: the entropy regulariser added with the wrong sign (a penalty instead of a bonus). With the same
+    Q for every action the advantage is 0, so the loss is -entropy_coef * mean entropy and a gradient step on
+    the logits raises the entropy."""
+    torch.manual_seed(0)
+    logits = (torch.randn(8, 6) * 2).requires_grad_(True)
+    masks = torch.rand(8, 6) > 0.3
+    masks[:, 0] = True
+    actions = torch.zeros(8, dtype=torch.long)
+    q = torch.full((8, 6), 3.0)
+    loss, info = coma_actor_loss(logits, masks, actions, q, eps=0.1, entropy_coef=0.5)
+    entropy = policy_entropy(bounded_policy(logits, masks, 0.1))
+    assert info['advantage_abs'] < 1e-5
+    assert loss.item() == pytest.approx(-0.5 * entropy.mean().item(), rel=1e-5)
+    loss.backward()
+    with torch.no_grad():
+        stepped = policy_entropy(bounded_policy(logits - 2.0 * logits.grad, masks, 0.1))
+    assert stepped.mean() > entropy.mean() + 1e-3
+
+
+def test_update_with_an_entropy_bonus_and_a_flat_critic_raises_the_policy_entropy():
+    """Defect: the learner's actor step lowers the entropy under a positive entropy_coef (sign flipped in the loss
+    or in what the learner passes). A frozen critic with the same Q for every action makes the bonus the only
+    force on the actor."""
+    rng = np.random.default_rng(2)
+    batch = tiny_batch(rng)
+    learner = make_learner(optimizer='sgd', momentum=0.0, actor_lr=0.5, critic_lr=0.0, entropy_coef=0.1,
+                           data_passes=1, batch_size=10_000)
+    with torch.no_grad():
+        learner.critic.head[-1].weight.zero_()
+        learner.critic.head[-1].bias.fill_(2.0)
+        learner.actor.head[-1].bias.copy_(torch.tensor([3.0, 0.0, -1.0, 0.0, 1.0, -2.0]))  # a peaked start
+    samples = learner.flatten(batch)
+
+    def mean_entropy():
+        with torch.no_grad():
+            logits = learner.actor(*actor_inputs(learner.actor.spec, samples['planes']))
+            return float(policy_entropy(bounded_policy(logits, samples['masks'], 0.1)).mean())
+
+    before = mean_entropy()
+    stats = learner.update(batch, eps=0.1, rng=np.random.default_rng(0))
+    assert stats['advantage_abs'] < 1e-5
+    assert mean_entropy() > before + 1e-3

@@ -21,6 +21,7 @@ Exit code 0 when the mission finished, 1 when it was aborted or timed out, 2 on 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import json
 import os
@@ -77,7 +78,7 @@ def default_mission_file() -> str:
 class GraphOptions:
     """Node parameters of a mission graph beyond the mission YAML."""
 
-    planner: str = 'greedy'
+    planner: str = 'coma'          # what agent_node flies by default: the shipped policy
     policy_path: str = ''
     encoder_path: str = ''
     drop_probability: float = 0.0
@@ -140,6 +141,35 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
             agent['output_dir'] = os.path.join(out, 'agents')
         specs.append(NodeSpec(f'uav{i}', 'uav_ipp_agent', 'agent_node', 'agent', f'/uav{i}', agent))
     return specs
+
+
+# The arguments of launch/mission.launch.py: the GraphOptions fields a launch user may set, with the same
+# defaults as the `mission` launcher ('mission' is the YAML; empty means the shipped one).
+LAUNCH_ARGUMENTS = ('mission', 'planner', 'policy_path', 'encoder_path', 'drop_probability', 'latency',
+                    'goal_timeout', 'round_timeout', 'comms_wait_timeout', 'startup_timeout', 'min_step_period',
+                    'output_dir', 'mode', 'real_time_factor')
+
+
+def launch_argument_defaults() -> dict[str, str]:
+    """name -> default (as the string a launch argument holds) of every LAUNCH_ARGUMENTS entry."""
+    defaults = GraphOptions()
+    return {name: ('' if name == 'mission' else str(getattr(defaults, name))) for name in LAUNCH_ARGUMENTS}
+
+
+def graph_options_from_arguments(values: dict[str, str]) -> GraphOptions:
+    """GraphOptions from launch-argument strings (missing ones keep their defaults); MissionConfigError
+    names an argument that does not parse."""
+    fields = {f.name: f for f in dataclasses.fields(GraphOptions)}
+    options = {}
+    for name, text in values.items():
+        if name == 'mission' or name not in fields:
+            continue
+        kind = type(getattr(GraphOptions(), name))
+        try:
+            options[name] = kind(text)
+        except ValueError as error:
+            raise MissionConfigError(f'launch argument {name}:={text!r}: {error}') from None
+    return GraphOptions(**options)
 
 
 def executable_path(package: str, executable: str) -> pathlib.Path:

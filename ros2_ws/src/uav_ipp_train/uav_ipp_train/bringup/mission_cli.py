@@ -53,28 +53,30 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--mission', default=None, help='mission YAML (default: the shipped config/mission.yaml)')
     parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                         help='override a mission field, e.g. --set budget=4 --set scenario.name=corner')
-    parser.add_argument('--planner', default='greedy', choices=PLANNER_NAMES)
+    parser.add_argument('--planner', default=GraphOptions.planner, choices=PLANNER_NAMES)
     parser.add_argument('--policy', default='', help='policy artifact for --planner coma (default: the shipped one)')
     parser.add_argument('--encoder', default='', help='encoder artifact for --planner coma (default: the recorded one)')
-    parser.add_argument('--drop-probability', type=float, default=0.0, help='relay: per-delivery loss probability')
-    parser.add_argument('--latency', type=float, default=0.0, help='relay: delivery delay (s)')
-    parser.add_argument('--goal-timeout', type=float, default=5.0, help='sim: s a UAV has to answer a step')
-    parser.add_argument('--round-timeout', type=float, default=2.0, help='relay: s to wait for a step\'s packets')
-    parser.add_argument('--comms-wait-timeout', type=float, default=3.0,
+    parser.add_argument('--drop-probability', type=float, default=GraphOptions.drop_probability, help='relay: per-delivery loss probability')
+    parser.add_argument('--latency', type=float, default=GraphOptions.latency, help='relay: delivery delay (s)')
+    parser.add_argument('--goal-timeout', type=float, default=GraphOptions.goal_timeout, help='sim: s a UAV has to answer a step')
+    parser.add_argument('--round-timeout', type=float, default=GraphOptions.round_timeout, help='relay: s to wait for a step\'s packets')
+    parser.add_argument('--comms-wait-timeout', type=float, default=GraphOptions.comms_wait_timeout,
                         help='agents: s to wait for the round-end marker')
-    parser.add_argument('--startup-timeout', type=float, default=60.0, help='sim: s to wait for the graph')
-    parser.add_argument('--min-step-period', type=float, default=0.0,
+    parser.add_argument('--startup-timeout', type=float, default=GraphOptions.startup_timeout, help='sim: s to wait for the graph')
+    parser.add_argument('--min-step-period', type=float, default=GraphOptions.min_step_period,
                         help='sim: wall s a step lasts at least (e.g. 1.0 to follow the mission live)')
     parser.add_argument('--timeout', type=float, default=600.0, help='s before the whole mission is given up')
     parser.add_argument('--runs-dir', default='runs', help='parent of the run folder (default: runs/)')
     parser.add_argument('--run-dir', default='', help='exact run folder (default: runs/<time>-seed<k>-<planner>)')
     parser.add_argument('--domain-id', type=int, default=None,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free one leased for the run)')
-    parser.add_argument('--mode', choices=('lockstep', 'drivers'), default='lockstep',
+    parser.add_argument('--mode', choices=('lockstep', 'drivers'), default=GraphOptions.mode,
                         help='lockstep (one image per step) or drivers (pose and camera streams, kinematics, TF; '
                              'docs/drivers.md)')
-    parser.add_argument('--real-time-factor', type=float, default=4.0,
+    parser.add_argument('--real-time-factor', type=float, default=GraphOptions.real_time_factor,
                         help='drivers mode: sim seconds per wall second (default 4)')
+    parser.add_argument('--observers', type=int, default=0,
+                        help='the sim waits for this many more observers (e.g. a live trainer) on every UAV\'s topics')
     parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
     parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
     return parser
@@ -107,19 +109,25 @@ def main(argv=None) -> int:
         return _run(args, config, ros_parameters, domain_id)
 
 
+def graph_options(args, output_dir: str) -> GraphOptions:
+    """The GraphOptions of a parsed command line (the launch file builds its own from the same defaults)."""
+    return GraphOptions(planner=args.planner, policy_path=os.path.abspath(args.policy) if args.policy else '',
+                        encoder_path=os.path.abspath(args.encoder) if args.encoder else '',
+                        drop_probability=args.drop_probability, latency=args.latency,
+                        goal_timeout=args.goal_timeout, round_timeout=args.round_timeout,
+                        comms_wait_timeout=args.comms_wait_timeout, startup_timeout=args.startup_timeout,
+                        min_step_period=args.min_step_period,
+                        extra_subscribers=max(args.observers, 0) + (1 if args.record else 0),
+                        output_dir=output_dir, mode=args.mode, real_time_factor=args.real_time_factor)
+
+
 def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> int:
     run_dir = _run_dir(args, config).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     run_mission_file = run_dir / 'mission.yaml'
     with atomic_write(run_mission_file, 'w') as f:
         yaml.safe_dump(ros_parameters, f, sort_keys=False)
-    options = GraphOptions(planner=args.planner, policy_path=os.path.abspath(args.policy) if args.policy else '',
-                           encoder_path=os.path.abspath(args.encoder) if args.encoder else '',
-                           drop_probability=args.drop_probability, latency=args.latency,
-                           goal_timeout=args.goal_timeout, round_timeout=args.round_timeout,
-                           comms_wait_timeout=args.comms_wait_timeout, startup_timeout=args.startup_timeout,
-                           min_step_period=args.min_step_period, extra_subscribers=1 if args.record else 0,
-                           output_dir=str(run_dir), mode=args.mode, real_time_factor=args.real_time_factor)
+    options = graph_options(args, str(run_dir))
     launcher = MissionLauncher(run_dir, str(run_mission_file), mission_graph(config, options), domain_id, args.record)
     print(f'mission: {config.n_agents} UAVs, seed {config.seed}, scenario {config.scenario.name}, planner '
           f'{args.planner}, budget {config.budget}, {args.mode} mode; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}', flush=True)

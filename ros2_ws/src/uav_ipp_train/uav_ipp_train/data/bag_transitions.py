@@ -1,4 +1,4 @@
-"""Training transitions rebuilt from a bag of a graph mission, for bags without /train/transitions (no rclpy).
+"""Training transitions rebuilt from what a graph mission's agents saw: from its bag, or live (no rclpy).
 
 A bag of the mission topics holds every input each agent saw: its camera images and poses (paired by
 header stamp, as the agent node pairs them), the teammates' packets and the relay's round-end markers
@@ -11,7 +11,10 @@ gives the critic planes (`features.critic_planes`) and the team reward (paper Eq
 weighted entropy before and after each step. No ground truth is needed, so a bag from real UAVs works
 too. Policy probabilities are not on any topic: they are stored as unknown (NaN).
 
-The transitions go through `episode_dataset.EpisodeAssembler`, so they obey the same rules and
+The inputs are gathered in a `MissionInputs` (one message at a time, from a bag's decoded messages or from
+live subscriptions: the `trainer` node fills the same container from the topics), then
+`transitions_from_inputs` replays them. The transitions go through `episode_dataset.EpisodeAssembler`, so
+they obey the same rules and
 format as collected ones. An agent whose inputs stop (failed, lost messages) ends the episode there,
 flagged truncated. The mission YAML must be the one the graph flew (the launcher writes it into the
 run folder as mission.yaml, next to bag/).
@@ -49,13 +52,24 @@ class ReplayDecider:
         return self.actions[view.step]
 
 
-def _uav_inputs(reader: BagReader, n_agents: int) -> dict[int, dict]:
-    """Per UAV: images, poses and goal positions by header stamp (ns), and its comms/in messages."""
-    inputs = {i: {'images': {}, 'poses': {}, 'goals': {}, 'packets': []} for i in range(n_agents)}
-    wanted = [f'/uav{i}/{kind}' for i in range(n_agents) for kind in _TOPIC_KINDS]
-    for message, msg in reader.decoded([t for t in wanted if t in reader.topics]):
-        uav, kind = int(message.topic.split('/')[1][3:]), message.topic.split('/', 2)[2]
-        box = inputs[uav]
+class MissionInputs:
+    """What each agent of one graph mission saw: per UAV its images, poses and goal positions by header
+    stamp (ns) and its comms/in messages, as `add` is given them (bag or live, same order per topic)."""
+
+    def __init__(self, n_agents: int):
+        self.n_agents = n_agents
+        self.topics = [f'/uav{i}/{kind}' for i in range(n_agents) for kind in _TOPIC_KINDS]
+        self.per_uav = {i: {'images': {}, 'poses': {}, 'goals': {}, 'packets': []} for i in range(n_agents)}
+
+    def add(self, topic: str, msg) -> None:
+        """Take one message of a /uavN/{camera/image_raw, pose, goal_pose, comms/in} topic (others ignored)."""
+        parts = topic.split('/', 2)
+        if len(parts) != 3 or not parts[1].startswith('uav') or not parts[1][3:].isdigit():
+            return
+        uav, kind = int(parts[1][3:]), parts[2]
+        if uav >= self.n_agents or kind not in _TOPIC_KINDS:
+            return
+        box = self.per_uav[uav]
         if kind == 'camera/image_raw':
             box['images'].setdefault(stamp_ns(msg.header.stamp), msg)  # re-sends carry the same stamp
         elif kind == 'pose':
@@ -64,7 +78,14 @@ def _uav_inputs(reader: BagReader, n_agents: int) -> dict[int, dict]:
             box['goals'].setdefault(stamp_ns(msg.header.stamp), position_of(msg.pose))
         else:
             box['packets'].append(msg)
-    return inputs
+
+
+def _uav_inputs(reader: BagReader, n_agents: int) -> dict[int, dict]:
+    """Per UAV: images, poses and goal positions by header stamp (ns), and its comms/in messages."""
+    inputs = MissionInputs(n_agents)
+    for message, msg in reader.decoded([t for t in inputs.topics if t in reader.topics]):
+        inputs.add(message.topic, msg)
+    return inputs.per_uav
 
 
 def _action_between(agent: OnboardAgent, goal_position) -> int | None:
@@ -79,10 +100,15 @@ def _action_between(agent: OnboardAgent, goal_position) -> int | None:
 
 def transitions_from_graph_bag(bag, config: MissionConfig, episode_id: int = 0) -> list[SimpleNamespace]:
     """The Transition-shaped records (fields of uav_ipp_msgs/Transition) of one recorded mission."""
-    reader = BagReader(bag)
+    return transitions_from_inputs(_bag_inputs(bag, config), config, episode_id)
+
+
+def transitions_from_inputs(inputs: dict[int, dict], config: MissionConfig, episode_id: int = 0,
+                            encode=None) -> list:
+    """The Transition-shaped records of one mission from `MissionInputs.per_uav` (module doc). With `encode`
+    (map channels (C, H, W) -> encoder features, an ADR policy's encoder) each record also carries the
+    features every agent's actor saw (`map_features`, (N, *F))."""
     n, budget = config.n_agents, config.budget
-    with reader:
-        inputs = _uav_inputs(reader, n)
     steps = {}   # uav -> sorted stamps that have both an image and a pose
     for uav, box in inputs.items():
         steps[uav] = sorted(set(box['images']) & set(box['poses']))
@@ -135,7 +161,9 @@ def transitions_from_graph_bag(bag, config: MissionConfig, episode_id: int = 0) 
         remaining = np.full((1, n), budget - t, dtype=np.int64)
         state = critic_planes(grid, nodes[None], remaining, budget, global_map.pooled_mean(0)[None],
                               np.stack([agent.own_bounds for agent in agents])[None])[0]
-        rows.append({'planes': np.stack([agent.observations[-1] for agent in agents]),
+        features = None if encode is None else \
+            np.stack([encode(agent.last_observation.map_channels()) for agent in agents])
+        rows.append({'planes': np.stack([agent.observations[-1] for agent in agents]), 'features': features,
                      'masks': np.stack([d.action_mask for d in decisions]),
                      'actions': np.asarray([d.action for d in decisions]), 'state': state,
                      'stamp': steps[0][t], 'weighted_entropy': weighted_entropy})
@@ -150,7 +178,8 @@ def transitions_from_graph_bag(bag, config: MissionConfig, episode_id: int = 0) 
             policy_probs=[], actor_inputs=row['planes'].ravel(), actor_input_shape=list(row['planes'].shape[1:]),
             state=row['state'].ravel(), state_shape=list(row['state'].shape), reward=row['reward'],
             remaining_budget=np.full(n, budget - t - 1, dtype=np.uint16),
-            terminated=t == budget - 1, truncated=t == len(rows) - 1 and t != budget - 1))
+            terminated=t == budget - 1, truncated=t == len(rows) - 1 and t != budget - 1,
+            map_features=row['features']))
     return records
 
 
@@ -166,8 +195,20 @@ def episodes_from_graph_bag(bag, mission=None, episode_id: int = 0) -> tuple[lis
     with BagReader(bag) as reader:
         for message, msg in reader.decoded([t for t in reader.topics if t == '/mission/state']):
             assembler.mission_info.update(seed=int(msg.seed), scenario=str(msg.scenario))
-    episodes = []
-    for record in transitions_from_graph_bag(bag, config, episode_id):
-        episodes += assembler.add(record)
+    episodes = episodes_from_inputs(_bag_inputs(bag, config), config, assembler, episode_id)
     episodes += assembler.close('bag ended')
     return episodes, assembler
+
+
+def _bag_inputs(bag, config: MissionConfig) -> dict[int, dict]:
+    with BagReader(bag) as reader:
+        return _uav_inputs(reader, config.n_agents)
+
+
+def episodes_from_inputs(inputs: dict[int, dict], config: MissionConfig, assembler: EpisodeAssembler,
+                         episode_id: int = 0, encode=None) -> list[Episode]:
+    """The episodes `assembler` completes from one mission's inputs (the bag path and the live trainer)."""
+    episodes = []
+    for record in transitions_from_inputs(inputs, config, episode_id, encode):
+        episodes += assembler.add(record)
+    return episodes

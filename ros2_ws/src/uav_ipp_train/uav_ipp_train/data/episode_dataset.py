@@ -51,6 +51,8 @@ from uav_ipp_agent.atomic_files import atomic_write
 FORMAT_NAME = 'uav_ipp_episodes'
 FORMAT_VERSION = 1
 TRANSITIONS_TOPIC = '/train/transitions'
+# Encoder features of every step (T, N, *F), for policies with an ADR encoder; absent otherwise.
+OPTIONAL_ARRAY = 'map_features'
 ARRAY_FIELDS = ('actions', 'action_masks', 'policy_probs', 'actor_inputs', 'state', 'rewards',
                 'remaining_budget', 'terminated', 'truncated', 'steps', 'stamps')
 _PROB_SUM_TOLERANCE = 1e-3
@@ -208,6 +210,9 @@ class EpisodeAssembler:
             self.last_error = str(exc)
             self._reject(exc.rule)
             return []
+        features = getattr(msg, 'map_features', None)  # ADR encoder features (N, *F): rebuilt records only
+        if features is not None:
+            t['map_features'] = np.asarray(features, dtype=np.float32)
         done: list[Episode] = []
         episode_id = t['episode_id']
         if episode_id in self._finished_ids:
@@ -259,6 +264,8 @@ class EpisodeAssembler:
     def _episode(self, current: _OpenEpisode, complete: bool, reason: str) -> Episode:
         ts = current.transitions
         arrays = {name: np.stack([t[name] for t in ts]) for name in ARRAY_FIELDS}
+        if all('map_features' in t for t in ts):
+            arrays['map_features'] = np.stack([t['map_features'] for t in ts])
         meta = {'format': FORMAT_NAME, 'format_version': FORMAT_VERSION, 'episode_id': current.episode_id,
                 'run': self.run, 'complete': complete, 'reason': reason, 'n_agents': ts[0]['n_agents'],
                 'n_actions': ts[0]['n_actions'], 'has_policy_probs': all(t['has_policy_probs'] for t in ts),
@@ -305,6 +312,8 @@ def read_episode(path) -> Episode:
             if missing:
                 raise EpisodeFormatError(f'{path}: missing arrays {missing}')
             arrays = {name: data[name] for name in ARRAY_FIELDS}
+            if OPTIONAL_ARRAY in data.files:
+                arrays[OPTIONAL_ARRAY] = data[OPTIONAL_ARRAY]
             meta = json.loads(str(data['meta']))
     except EpisodeFormatError:
         raise
@@ -365,7 +374,8 @@ class EpisodeDataset:
 
 def episode_batch_arrays(episodes: Iterable[Episode]) -> dict:
     """The fields of `coma.EpisodeBatch` for equal-length episodes: states (B, T, *C), planes
-    (B, T, N, *S), map_features None, masks, actions (int64), rewards, dones (B, T)."""
+    (B, T, N, *S), map_features (B, T, N, *F) when every episode has them (ADR policies) else None, masks,
+    actions (int64), rewards, dones (B, T)."""
     episodes = list(episodes)
     if not episodes:
         raise ValueError('no episodes')
@@ -374,7 +384,8 @@ def episode_batch_arrays(episodes: Iterable[Episode]) -> dict:
         raise ValueError(f'episodes of different lengths {sorted(lengths)}: batch equal lengths together')
     return {'states': np.stack([e['state'] for e in episodes]),
             'planes': np.stack([e['actor_inputs'] for e in episodes]),
-            'map_features': None,
+            'map_features': (np.stack([e['map_features'] for e in episodes])
+                             if all('map_features' in e.arrays for e in episodes) else None),
             'masks': np.stack([e['action_masks'] for e in episodes]),
             'actions': np.stack([e['actions'] for e in episodes]).astype(np.int64),
             'rewards': np.stack([e['rewards'] for e in episodes]),

@@ -1,0 +1,186 @@
+"""The live trainer: joins a running mission graph and trains the agents' actor from what they fly
+(`ros2 run uav_ipp_train trainer -o DATASET --policy-out POLICY.pt`).
+
+1. It subscribes to what every agent sees (camera/image_raw, pose, goal_pose, comms/in of each /uavN) and
+   rebuilds each UAV's transitions exactly as `collector --from-bag` does from a bag: the same
+   `data.bag_transitions.MissionInputs` container and replay through the agents' own core. A mission
+   ends with its FINISHED (or ABORTED) /mission/state; its episode is written at once, atomically, into the
+   episode dataset (`data.episode_dataset`, the collector's format). A crash loses at most the open mission.
+2. Every `--every` finished missions it runs a round of COMA updates (`learning.offline.offline_updates`,
+   the same path as `train_offline`): the actor starts from the last exported one (first round: `--init-policy`)
+   and the critic from the last round's critic artifact (first round: `--init-critic`, else fresh), then
+   it exports the actor to `--policy-out` (and the critic beside it, `<policy-out>.critic.pt`). Agents load
+   it with `-p policy_path:=...` (`mission --policy`); restart them to fly it.
+3. On-policy restriction (learning/offline.py): a round learns only from the episodes finished since the
+   previous export, i.e. flown by the policy it updates once the agents were restarted on it. Episodes of
+   other policies stay in the dataset for `train_offline`, but the trainer does not learn from them.
+4. ADR policies: with an encoder, each step's encoder features are rebuilt from the replayed beliefs with the
+   policy's own encoder and stored with the episode (`map_features`), so the actor learns from what it saw.
+
+The sim starts a mission only once `extra_subscribers` observers subscribe to every UAV's camera,
+goal_pose and comms/out (`mission --observers 1`); the trainer subscribes to comms/out for that reason only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import Image
+from uav_ipp_msgs.msg import CommsPacket, MissionState
+
+from uav_ipp_agent import qos
+from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, save_policy
+from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.mission import MissionConfigError, load_mission
+from uav_ipp_agent.onboard import DEFAULT_POLICY
+from uav_ipp_train.data.bag_transitions import MissionInputs, episodes_from_inputs
+from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_dataset_info, write_episode
+from uav_ipp_train.learning.offline import CriticArtifactError, offline_updates, save_critic
+
+
+class TrainerNode(Node):
+    """Topics in, episodes and exported policies out (module doc)."""
+
+    def __init__(self, args):
+        super().__init__('trainer')
+        self.args = args
+        self.config = load_mission(args.mission)
+        self.policy = ActorPolicy.load(args.init_policy)
+        self.policy_source = args.init_policy
+        self.critic_path = args.init_critic or None
+        self.encode = ((lambda channels: self.policy.encode_maps(channels[None])[0])
+                       if self.policy.uses_map_channels else None)
+        write_dataset_info(args.output)
+        self.assembler = EpisodeAssembler(run='trainer', source='live_trainer')
+        self.inputs = MissionInputs(self.config.n_agents)
+        self.mission_phase = None
+        self.fresh: list = []            # complete episodes since the last export (on-policy data)
+        self.missions = self.rounds = 0
+        self.written: list[str] = []
+        self.history: list[dict] = []
+        n = self.config.n_agents
+        for i in range(n):
+            for kind, msg_type, profile in (('camera/image_raw', Image, qos.SENSOR), ('pose', PoseStamped, qos.SENSOR),
+                                            ('goal_pose', PoseStamped, qos.COMMAND),
+                                            ('comms/in', CommsPacket, qos.COMMS)):
+                topic = f'/uav{i}/{kind}'
+                self.create_subscription(msg_type, topic, lambda msg, topic=topic: self.inputs.add(topic, msg),
+                                         profile)
+            # counted by the sim as an observer of the team's radio (module doc); the data comes from comms/in
+            self.create_subscription(CommsPacket, f'/uav{i}/comms/out', lambda msg: None, qos.COMMS)
+        self.create_subscription(MissionState, '/mission/state', self.on_state, qos.STATUS_WATCH)
+        self.get_logger().info(f'training {args.init_policy} ({self.policy.spec.encoder_kind} encoder) from the '
+                               f'graph of {n} UAVs: episodes -> {args.output}, a round every {args.every} '
+                               f'mission(s) -> {args.policy_out}')
+
+    def on_state(self, msg: MissionState) -> None:
+        phase = int(msg.phase)
+        if phase in (MissionState.PHASE_WAITING, MissionState.PHASE_RUNNING) and \
+                self.mission_phase in (None, MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED) and \
+                phase != self.mission_phase:
+            self.inputs = MissionInputs(self.config.n_agents)   # a new mission starts
+            self.assembler.mission_info.update(seed=int(msg.seed), scenario=str(msg.scenario))
+        if phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED) and \
+                self.mission_phase not in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED, None):
+            self.mission_phase = phase
+            self.finish_mission(int(msg.seed))
+        self.mission_phase = phase
+
+    def finish_mission(self, seed: int) -> None:
+        """Rebuild, write and (every --every missions) learn."""
+        config = self.config.replace(seed=seed)
+        episodes = episodes_from_inputs(self.inputs.per_uav, config, self.assembler, self.missions, self.encode)
+        episodes += self.assembler.close('mission ended')
+        self.missions += 1
+        for episode in episodes:
+            path = write_episode(self.args.output, episode)
+            self.written.append(str(path))
+            state = 'complete' if episode.complete else f"incomplete ({episode.meta['reason']})"
+            self.get_logger().info(f'mission {self.missions} (seed {seed}): {episode.length} steps, {state} -> {path}')
+            if episode.complete:
+                self.fresh.append(episode)
+        if not episodes:
+            self.get_logger().warning(f'mission {self.missions} (seed {seed}): no transitions could be rebuilt')
+        if self.fresh and self.missions % self.args.every == 0:
+            self.train_round()
+
+    def train_round(self) -> None:
+        self.rounds += 1
+        try:
+            result = offline_updates(self.policy, self.fresh, updates=self.args.updates, eps=self.args.eps,
+                                     seed=self.args.seed + self.rounds, critic_path=self.critic_path)
+        except (ValueError, CriticArtifactError) as error:
+            self.get_logger().error(f'round {self.rounds}: cannot learn: {error}')
+            return
+        info = {'trainer': {'round': self.rounds, 'episodes': result.episodes, 'updates': self.args.updates,
+                            'init_policy': self.policy_source, 'init_critic': self.critic_path or '',
+                            'on_policy': 'episodes finished since the previous export'}}
+        path = save_policy(self.args.policy_out, result.learner.actor, self.policy.encoder_path, info)
+        critic_path = str(path) + '.critic.pt'
+        spec = self.policy.spec
+        save_critic(critic_path, result.learner.critic, result.n_agents, spec.n_actions, spec.grid_shape)
+        last = result.stats[-1]
+        self.history.append({'round': self.rounds, 'episodes': result.episodes, 'policy': str(path),
+                             'critic': critic_path, **{k: float(v) for k, v in last.items()}})
+        with atomic_write(str(path) + '.rounds.json', 'w') as f:
+            json.dump(self.history, f, indent=2)
+        self.get_logger().info(f'round {self.rounds}: {result.episodes} episode(s), {self.args.updates} update(s) -> '
+                               f'{path} (critic {critic_path}); ' + ', '.join(f'{k} {v:.4f}' for k, v in
+                                                                             sorted(last.items())))
+        self.policy = ActorPolicy.load(path)          # the next round continues from the export
+        self.policy_source = str(path)
+        self.critic_path = critic_path
+        self.encode = ((lambda channels: self.policy.encode_maps(channels[None])[0])
+                       if self.policy.uses_map_channels else None)
+        self.fresh = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='trainer', description=__doc__.splitlines()[0])
+    parser.add_argument('-o', '--output', default='datasets/live', help='episode dataset folder')
+    parser.add_argument('--policy-out', required=True, help='policy artifact each round exports (.pt)')
+    parser.add_argument('--mission', help='the mission YAML the graph flies (default: the shipped one)')
+    parser.add_argument('--init-policy', default=str(DEFAULT_POLICY), help='actor to start from (default: shipped)')
+    parser.add_argument('--init-critic', default='', help='critic to warm-start from (a previous <policy>.critic.pt)')
+    parser.add_argument('--every', type=int, default=1, help='finished missions per round of updates')
+    parser.add_argument('--updates', type=int, default=3, help='learner passes over the round\'s episodes')
+    parser.add_argument('--eps', type=float, default=0.02, help='exploration floor of the bounded softmax')
+    parser.add_argument('--seed', type=int, default=0)
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = sys.argv if argv is None else argv
+    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    if args.every < 1 or args.updates < 1:
+        print('trainer: --every and --updates must be >= 1', file=sys.stderr)
+        return 2
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = TrainerNode(args)
+        rclpy.spin(node)
+    except (MissionConfigError, PolicyArtifactError, OSError) as error:
+        print(f'trainer: {error}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second signal must not cut a write short
+        if node is not None:
+            print(f'trainer: {node.missions} missions, {len(node.written)} episode files, {node.rounds} rounds',
+                  flush=True)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
