@@ -187,7 +187,8 @@ def test_graph_has_one_agent_per_uav_with_its_namespace():
     command = node_command(specs[3], '/tmp/run/mission.yaml')
     assert command[1:] == ['--ros-args', '-r', '__node:=agent', '-r', '__ns:=/uav1', '--params-file',
                            '/tmp/run/mission.yaml', '-p', 'uav_id:=1', '-p', 'planner:=random', '-p',
-                           'comms_wait_timeout:=3.0', '-p', 'mode:=lockstep', '-p', 'output_dir:=/tmp/run/agents']
+                           'comms_wait_timeout:=3.0', '-p', 'mode:=lockstep', '-p', 'sim_timeout:=10.0', '-p',
+                           'output_dir:=/tmp/run/agents']
     drivers = mission_graph(config, GraphOptions(planner='random', mode='drivers', real_time_factor=3.0))
     sim, relay, agent = drivers[0].parameters, drivers[1].parameters, drivers[3].parameters
     assert sim['mode'] == relay['mode'] == agent['mode'] == 'drivers' and sim['real_time_factor'] == 3.0

@@ -4,7 +4,7 @@ import os
 import pytest
 import yaml
 
-from uav_ipp_agent.mission import MissionConfig, MissionConfigError, load_mission
+from uav_ipp_agent.mission import MissionConfig, MissionConfigError, apply_overrides, load_mission
 
 CONFIG_FILE = os.path.join(os.path.dirname(__file__), '..', 'config', 'mission.yaml')
 
@@ -94,3 +94,23 @@ def test_replace_validates():
     with pytest.raises(MissionConfigError, match='^budget'):
         MissionConfig().replace(budget=-1)
     assert math.isclose(MissionConfig().replace(area_size=100.0).cell_size, 100 / 493)
+
+
+@pytest.mark.parametrize('override, key', [
+    ('budget=70000', 'budget'), ('seed=100000000000000000000', 'seed'), ('grid_size=5', 'grid_size'),
+    ('grid_size=100000', 'grid_size'), ('n_agents=70000', 'n_agents'),
+])
+def test_values_beyond_what_the_nodes_and_messages_carry_are_refused(override, key):
+    """Bounds from the message field widths (uint16 budgets and ids, uint64 seed) and a planning grid that
+    needs a cell per block: refused at validation, naming the key, instead of crashing a node later."""
+    with pytest.raises(MissionConfigError, match=key):
+        apply_overrides(load_mission(None), [override])
+
+
+def test_an_image_terrain_must_exist_and_be_an_image_sized_file(tmp_path):
+    with pytest.raises(MissionConfigError, match='no such file'):
+        apply_overrides(load_mission(None), ['scenario.name=image', f'scenario.image_path={tmp_path / "x.png"}'])
+    empty = tmp_path / 'empty.png'
+    empty.write_bytes(b'')
+    with pytest.raises(MissionConfigError, match='bytes'):
+        apply_overrides(load_mission(None), ['scenario.name=image', f'scenario.image_path={empty}'])

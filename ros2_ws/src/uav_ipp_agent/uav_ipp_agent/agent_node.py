@@ -75,6 +75,8 @@ PARAMETERS = (
     ('waypoint_timeout', 20.0, 'drivers: s to reach a commanded waypoint (then re-command, then hold)'),
     ('max_waypoint_retries', 2, 'drivers: re-commands of a waypoint not reached before holding'),
     ('max_stamp_age', 1.0, 'drivers: s a pose / image stamp may be from now'),
+    ('sim_timeout', 10.0, 's (wall) without /mission/state, once a sim was seen, before the agent writes its '
+                          'record and exits (code 3): the sim is gone'),
     ('planner', 'coma', f'decision maker: {" | ".join(PLANNER_NAMES)} (coma = trained actor from policy_path)'),
     ('policy_path', '', "policy artifact (.pt) for planner:=coma; '' = the shipped default policy"),
     ('encoder_path', '', 'ADR encoder artifact (.npz) for planner:=coma; default: the one recorded with the policy'),
@@ -141,6 +143,9 @@ class AgentNode(Node):
             raise StartupError(str(error)) from error
         self._own_patches: list = []                 # (step, CellPatch) of every own measurement
         self._record_complete = False
+        self.sim_timeout = float(p['sim_timeout'])
+        self._last_sim_wall: float | None = None     # monotonic time of the latest /mission/state
+        self.exit_code: int | None = None            # set when the node must end (main returns it)
         self.handled = {'poses': 0, 'images': 0, 'packets': 0}   # messages taken in (drivers bench)
         self._decision_latencies: list[float] = []
         self.frame = f'uav{self.uav_id}/base_link'
@@ -258,6 +263,7 @@ class AgentNode(Node):
 
     @guarded
     def on_mission_state(self, msg: MissionState):
+        self._last_sim_wall = time.monotonic()
         if self.uav_id in msg.failed_agents and self.state != AgentStatus.STATE_FAILED:
             self.state = AgentStatus.STATE_FAILED
             self.message = 'the mission marked this UAV failed (it missed a goal timeout)'
@@ -369,6 +375,9 @@ class AgentNode(Node):
             self._wall_ready = time.monotonic()
             self.get_logger().info('ready')
             self.publish_status()
+        if self._last_sim_wall is not None and not self._done_or_failed() and \
+                time.monotonic() - self._last_sim_wall > self.sim_timeout:
+            return self._sim_lost()
         if self.drivers and self.state not in (AgentStatus.STATE_STARTING, AgentStatus.STATE_DONE,
                                                AgentStatus.STATE_FAILED):
             self._act(self.cycle.on_tick(self._now()))
@@ -377,6 +386,16 @@ class AgentNode(Node):
                                       f'{self.comms_wait_timeout:g} s: deciding with the packets received')
             self.core.close_round(self.core.step)
             self._try_decide()
+
+    def _sim_lost(self):
+        """No mission state for sim_timeout: keep what was collected and end (exit code 3)."""
+        self.message = (f'the sim is gone: no /mission/state for {self.sim_timeout:g} s; record written, '
+                        f'stopping after {max(self.core.step, 0)} steps')
+        self.get_logger().error(self.message)
+        self.state = AgentStatus.STATE_FAILED
+        self.write_record()
+        self.publish_status()
+        self.exit_code = 3
 
     def _ready(self) -> bool:
         if self.goal_pub.get_subscription_count() < 1:
@@ -452,7 +471,9 @@ def main(args=None):
     node = None
     try:
         node = AgentNode()
-        rclpy.spin(node)
+        while rclpy.ok() and node.exit_code is None:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return node.exit_code or 0
     except StartupError as error:
         print(f'agent_node: refusing to start: {error}', file=sys.stderr)
         return 2

@@ -285,10 +285,20 @@ def _require(ok: bool, key: str, message: str):
         raise MissionConfigError(f'{key}: {message}')
 
 
+# Bounds set by what the nodes and messages carry: the seed is a uint64 (MissionState), budgets and steps
+# travel as uint16 (AgentStatus.remaining_budget, CommsPacket.remaining_budget), UAV ids as uint16; a map
+# must give every planning block at least one cell, and stay within what a UAV's memory holds.
+MAX_SEED = 2 ** 64 - 1
+MAX_BUDGET = 2 ** 16 - 1
+MAX_AGENTS = 2 ** 16 - 1
+MAX_GRID_SIZE = 4096
+MAX_IMAGE_BYTES = 64 * 2 ** 20
+
+
 def _validate(c: MissionConfig):
-    _require(c.seed >= 0, 'seed', f'{c.seed} must be >= 0')
+    _require(0 <= c.seed <= MAX_SEED, 'seed', f'{c.seed} must be in 0 .. 2^64 - 1 (MissionState.seed is a uint64)')
     _require(c.area_size > 0, 'area_size', f'{c.area_size} must be > 0')
-    _require(c.grid_size >= 1, 'grid_size', f'{c.grid_size} must be >= 1')
+    _require(1 <= c.grid_size <= MAX_GRID_SIZE, 'grid_size', f'{c.grid_size} must be in 1 .. {MAX_GRID_SIZE}')
     _require(c.lattice_spacing > 0, 'lattice_spacing', f'{c.lattice_spacing} must be > 0')
     steps = c.area_size / c.lattice_spacing
     _require(abs(steps - round(steps)) < 1e-9 and round(steps) >= 1, 'lattice_spacing',
@@ -302,8 +312,12 @@ def _validate(c: MissionConfig):
                  f'{h} is not on the lattice (a multiple of lattice_spacing {c.lattice_spacing})')
         if i:
             _require(h > c.altitudes[i - 1], key, f'{h} must be above altitudes[{i - 1}]')
-    _require(c.budget >= 1, 'budget', f'{c.budget} must be >= 1')
-    _require(c.n_agents >= 1, 'n_agents', f'{c.n_agents} must be >= 1')
+    _require(1 <= c.budget <= MAX_BUDGET, 'budget', f'{c.budget} must be in 1 .. {MAX_BUDGET} '
+             '(budgets travel as uint16)')
+    _require(1 <= c.n_agents <= MAX_AGENTS, 'n_agents', f'{c.n_agents} must be in 1 .. {MAX_AGENTS}')
+    blocks = max(c.lattice_shape[:2])
+    _require(c.grid_size >= blocks, 'grid_size', f'{c.grid_size} cells cannot hold the {blocks} x {blocks} planning '
+             f'blocks of the lattice (at least one cell each)')
     _require(c.n_agents <= c.n_lattice_nodes, 'n_agents',
              f'{c.n_agents} exceeds the {c.n_lattice_nodes} lattice nodes')
     _require(c.start_policy in START_POLICIES, 'start_policy',
@@ -353,6 +367,10 @@ def _validate(c: MissionConfig):
              f'{s.image_threshold} is not in (0, 1]')
     if s.name == 'image':
         _require(bool(s.image_path), 'scenario.image_path', "required when scenario.name is 'image'")
+        _require(os.path.isfile(s.image_path), 'scenario.image_path', f'no such file {s.image_path!r}')
+        size = os.path.getsize(s.image_path)
+        _require(0 < size <= MAX_IMAGE_BYTES, 'scenario.image_path',
+                 f'{s.image_path!r} has {size} bytes (an image of 1 .. {MAX_IMAGE_BYTES} bytes expected)')
 
 
 def apply_overrides(config: MissionConfig, overrides=()) -> MissionConfig:

@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from uav_ipp_agent.mission import SCENARIO_NAMES, MissionConfig, ScenarioConfig
+from uav_ipp_agent.mission import SCENARIO_NAMES, MissionConfig, MissionConfigError, ScenarioConfig
 from uav_ipp_sim.terrain import SCENARIOS, field_sigma, gaussian_random_field, make_terrain
 
 SMALL = dict(area_size=50.0, grid_size=200)
@@ -103,7 +103,7 @@ def test_png_loader(tmp_path):
 
 
 def test_png_loader_errors(tmp_path):
-    with pytest.raises(FileNotFoundError, match='scenario.image_path'):
+    with pytest.raises(MissionConfigError, match='scenario.image_path'):
         make_terrain(config(name='image', image_path=str(tmp_path / 'missing.png')), None)
     corrupt = tmp_path / 'corrupt.png'
     corrupt.write_bytes(b'\x89PNG\r\n\x1a\nnot really a png')

@@ -54,6 +54,8 @@ PARAMETERS = (
     ('round_timeout', 2.0, 's after the first packet of a step after which its round closes anyway'),
     ('record_path', '', 'if set, write the relay counters and packet sizes there (JSON) at the end'),
     ('mode', 'lockstep', 'lockstep: per-step rounds closed by a marker | drivers: forward every packet at once'),
+    ('sim_timeout', 10.0, 's (wall) without /mission/state, once a sim was seen, before the relay writes its '
+                          'record and exits (code 3)'),
 )
 
 
@@ -86,6 +88,9 @@ class CommsRelayNode(Node):
             raise MissionConfigError(f"mode: {self.mode!r} is not 'lockstep' or 'drivers'")
         self.latest_poses: np.ndarray | None = None
         self.latest_state: MissionState | None = None
+        self.sim_timeout = float(p['sim_timeout'])
+        self._last_sim_wall: float | None = None
+        self.exit_code: int | None = None
         self.comms = CommsModel(self.mission, mission_rngs(self.mission.seed)['comms'])
         self.drop_rng = relay_drop_rng(self.mission.seed)
         n = self.mission.n_agents
@@ -114,6 +119,9 @@ class CommsRelayNode(Node):
     # ---- inputs ---------------------------------------------------------------------------------
     def on_state(self, msg: MissionState):
         self.latest_state = msg
+        self._last_sim_wall = time.monotonic()
+        if msg.phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED):
+            self._last_sim_wall = None  # the mission is over: silence from now on is expected
         if self.mode == 'drivers':
             if msg.phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED):
                 self.write_record()
@@ -268,6 +276,12 @@ class CommsRelayNode(Node):
 
     def on_tick(self):
         now = time.monotonic()
+        if self._last_sim_wall is not None and now - self._last_sim_wall > self.sim_timeout:
+            self.get_logger().error(f'the sim is gone: no /mission/state for {self.sim_timeout:g} s; '
+                                    'record written, exiting')
+            self.write_record()
+            self.exit_code = 3
+            return
         for rnd in list(self.rounds.values()):
             if not rnd.closed and now - rnd.first_arrival > self.round_timeout:
                 missing = sorted(set(self.states[rnd.stamp].live_agents) - {s for s, _, _ in rnd.packets}) \
@@ -307,7 +321,9 @@ def main(args=None):
     node = None
     try:
         node = CommsRelayNode()
-        rclpy.spin(node)
+        while rclpy.ok() and node.exit_code is None:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        return node.exit_code or 0
     except MissionConfigError as error:
         print(f'comms_relay: invalid configuration: {error}', file=sys.stderr)
         return 2

@@ -271,6 +271,7 @@ class SimNode(SimNodeBase):
         self._create_interfaces(qos.SENSOR_RELIABLE, self.world.truth, self.world.interest)
         self.publish_state(MissionState.PHASE_WAITING)
         self.create_timer(0.05, self.on_tick)
+        self.create_timer(1.0, self._heartbeat)
         self.get_logger().info(f'lock-step mission seed {self.mission.seed}, scenario {self.world.scenario}, '
                                f'{n} UAVs, budget {self.mission.budget}: waiting for the agents')
 
@@ -287,6 +288,11 @@ class SimNode(SimNodeBase):
         msg.header.stamp = self.stamp
         msg.header.frame_id = 'map'
         self.state_pub.publish(msg)
+
+    def _heartbeat(self):
+        """The current state again every second, so agents and relay can tell a slow step from a dead sim."""
+        if self.phase in (RUNNING, FINISHING):
+            self.publish_state(MissionState.PHASE_RUNNING)
 
     # ---- callbacks ------------------------------------------------------------------------------
     def on_status(self, i: int, msg: AgentStatus):

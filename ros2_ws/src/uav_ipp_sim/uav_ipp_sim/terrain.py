@@ -174,10 +174,10 @@ def load_interest_image(path: str, grid_size: int) -> np.ndarray:
     """(G, G) float32 interest in [0, 1] from a PNG's red channel (grey level for grey images).
 
     Image row 0 is the north edge, so the image is flipped into map rows (row 0 = south).
-    Raises FileNotFoundError / ValueError naming the key and the path."""
+    Raises MissionConfigError naming the key and the path."""
     key = 'scenario.image_path'
     if not os.path.isfile(path):
-        raise FileNotFoundError(f'{key}: no such file {path!r}')
+        raise MissionConfigError(f'{key}: no such file {path!r}')
     stamp = os.stat(path)
     return _load_interest_cached(os.path.abspath(path), stamp.st_mtime_ns, stamp.st_size,
                                  grid_size).copy()
@@ -187,10 +187,10 @@ def load_interest_image(path: str, grid_size: int) -> np.ndarray:
 def _load_interest_cached(path: str, _mtime: int, _size: int, grid_size: int) -> np.ndarray:
     image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
-        raise ValueError(f'scenario.image_path: {path!r} is not a readable image')
+        raise MissionConfigError(f'scenario.image_path: {path!r} is not a readable image')
     if image.ndim == 3:
         if image.shape[2] < 3:
-            raise ValueError(f'scenario.image_path: {path!r} has {image.shape[2]} channels')
+            raise MissionConfigError(f'scenario.image_path: {path!r} has {image.shape[2]} channels')
         image = image[:, :, 2]  # OpenCV channel order is BGR(A)
     scale = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else 1.0
     interest = image.astype(np.float32) / scale

@@ -92,6 +92,7 @@ class GraphOptions:
     output_dir: str = ''          # run folder: records are written there when set
     mode: str = 'lockstep'        # lockstep | drivers (sim_node streams like real drivers; docs/drivers.md)
     real_time_factor: float = 4.0  # drivers mode: sim seconds per wall second
+    sim_timeout: float = 10.0     # agents and relay end (records written) after this long without the sim
 
 
 @dataclass(frozen=True)
@@ -115,7 +116,7 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
     sim = {'mode': options.mode, 'goal_timeout': options.goal_timeout, 'startup_timeout': options.startup_timeout,
            'min_step_period': options.min_step_period, 'extra_subscribers': options.extra_subscribers}
     relay = {'mode': options.mode, 'drop_probability': options.drop_probability, 'latency': options.latency,
-             'round_timeout': options.round_timeout}
+             'round_timeout': options.round_timeout, 'sim_timeout': options.sim_timeout}
     if drivers:
         sim['real_time_factor'] = options.real_time_factor
         # a goal answers an image; under load it reaches the sim a while later: two wall seconds, in sim seconds
@@ -128,7 +129,7 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
              NodeSpec('comms_relay', 'uav_ipp_sim', 'comms_relay', 'comms_relay', '', relay)]
     for i in range(config.n_agents):
         agent = {'uav_id': i, 'planner': options.planner, 'comms_wait_timeout': options.comms_wait_timeout,
-                 'mode': options.mode}
+                 'mode': options.mode, 'sim_timeout': options.sim_timeout}
         if drivers:
             agent['use_sim_time'] = True  # the agent's clock is the sim's /clock, as on a real UAV's drivers
             # /clock reaches a busy agent late: tolerate one wall second of it, in sim seconds
@@ -147,7 +148,7 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
 # defaults as the `mission` launcher ('mission' is the YAML; empty means the shipped one).
 LAUNCH_ARGUMENTS = ('mission', 'planner', 'policy_path', 'encoder_path', 'drop_probability', 'latency',
                     'goal_timeout', 'round_timeout', 'comms_wait_timeout', 'startup_timeout', 'min_step_period',
-                    'output_dir', 'mode', 'real_time_factor')
+                    'output_dir', 'mode', 'real_time_factor', 'sim_timeout')
 
 
 def launch_argument_defaults() -> dict[str, str]:
@@ -207,6 +208,30 @@ def prepare_mission(source: str, overrides=()) -> tuple[MissionConfig, dict]:
 
 
 # ---- processes ------------------------------------------------------------------------------------
+
+AGENT_MIB = 250       # measured peak RSS of one agent_node (bench_graph: ~206 MiB) plus headroom
+GRAPH_MIB = 400       # the sim, the relay and the launcher together
+
+
+def memory_available_mib() -> float:
+    """MemAvailable of this machine (MiB), or inf where /proc/meminfo does not say."""
+    try:
+        for line in pathlib.Path('/proc/meminfo').read_text().splitlines():
+            if line.startswith('MemAvailable:'):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return float('inf')
+
+
+def team_fits(n_agents: int) -> str:
+    """'' when a graph of n_agents processes fits this machine's free memory, else why not."""
+    need, have = GRAPH_MIB + AGENT_MIB * n_agents, memory_available_mib()
+    if need > have:
+        return (f'{n_agents} agent processes need about {need:.0f} MiB, this machine has {have:.0f} MiB available '
+                f'(--force starts them anyway)')
+    return ''
+
 
 def process_usage(pid: int) -> dict:
     """CPU seconds (user + system) and peak / current RSS (MiB) of a live process, from /proc."""
@@ -285,14 +310,31 @@ class MissionLauncher:
                         lines = [line for line in log.read_text().splitlines() if line.strip()]
                         print(f'mission: {label}: {lines[-1] if lines else "refused to start"}', file=sys.stderr)
                         return None
+            agents = [p for label, p in self.processes.items() if label.startswith('uav')]
+            if code is None and agents and all(p.poll() is not None for p in agents):
+                print('mission: every agent has ended while the sim has not: stopping the graph', file=sys.stderr)
+                return None
             if code is not None:
                 self.times['mission_end'] = time.time()
+                if code != 0:
+                    print(f'mission: sim: {self.last_error_line("sim")}', file=sys.stderr)
                 return code
             for label, process in self.processes.items():  # sample CPU / RSS while they are alive
                 if process.poll() is None:
                     self.usage.setdefault(label, {}).update(process_usage(process.pid))
             time.sleep(0.1)
         return None
+
+    def last_error_line(self, label: str) -> str:
+        """The node's own last error line from its log (or its last line)."""
+        self._logs[list(self.processes).index(label)].flush()
+        log = self.run_dir / 'logs' / f'{label}.log'
+        lines = [line for line in log.read_text(errors='replace').splitlines() if line.strip()] if log.is_file() else []
+        program = next((spec.executable for spec in self.specs if spec.label == label), label)
+        own = [line for line in lines if line.startswith(f'{program}:')]     # what the node itself says
+        logged = [line for line in lines if line.startswith('[ERROR]')]      # its ROS logger's errors
+        errors = [line for line in lines if 'error' in line.lower()]
+        return (own or logged or errors or lines or ['(no output)'])[-1]
 
     def stop(self, grace: float = 5.0):
         """SIGINT every process (the recorder last), then SIGTERM, then SIGKILL."""

@@ -22,6 +22,7 @@ from uav_ipp_train.bringup.launcher import (
     lease_ros_domain,
     mission_graph,
     prepare_mission,
+    team_fits,
 )
 
 
@@ -75,10 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
                              'docs/drivers.md)')
     parser.add_argument('--real-time-factor', type=float, default=GraphOptions.real_time_factor,
                         help='drivers mode: sim seconds per wall second (default 4)')
+    parser.add_argument('--sim-timeout', type=float, default=GraphOptions.sim_timeout,
+                        help='agents and relay: s without the sim before they write their records and end')
     parser.add_argument('--observers', type=int, default=0,
                         help='the sim waits for this many more observers (e.g. a live trainer) on every UAV\'s topics')
     parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
     parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
+    parser.add_argument('--force', action='store_true', help='start a team larger than the free memory holds')
     return parser
 
 
@@ -93,6 +97,9 @@ def main(argv=None) -> int:
             raise MissionConfigError(f'timeouts must satisfy --round-timeout ({args.round_timeout:g}) < '
                                      f'--comms-wait-timeout ({args.comms_wait_timeout:g}) < '
                                      f'--goal-timeout ({args.goal_timeout:g})')
+        too_big = '' if args.force else team_fits(config.n_agents)
+        if too_big:
+            raise MissionConfigError(f'n_agents: {too_big}')
         executables = {(s.package, s.executable) for s in mission_graph(config, GraphOptions())}
         if args.record:
             executables.add(('uav_ipp_train', 'record'))
@@ -118,7 +125,8 @@ def graph_options(args, output_dir: str) -> GraphOptions:
                         comms_wait_timeout=args.comms_wait_timeout, startup_timeout=args.startup_timeout,
                         min_step_period=args.min_step_period,
                         extra_subscribers=max(args.observers, 0) + (1 if args.record else 0),
-                        output_dir=output_dir, mode=args.mode, real_time_factor=args.real_time_factor)
+                        output_dir=output_dir, mode=args.mode, real_time_factor=args.real_time_factor,
+                        sim_timeout=args.sim_timeout)
 
 
 def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> int:
