@@ -260,3 +260,18 @@ def test_ros_domain_leases_are_exclusive_across_processes():
     time.sleep(0.1)
     with lease_ros_domain(other) as again:  # released when its holder died
         assert again == other
+
+
+def test_a_stamp_flood_never_evicts_the_steps_own_image_or_pose():
+    """The lock-step agent buffers unpaired images and poses by stamp (8 each); a flood of other stamps, future
+    or between steps, is dropped before the entry stamped for the step the sim announced."""
+    from uav_ipp_agent.agent_node import AgentNode
+    step = 5_000_000_000
+    buffer = {step: 'the step'}
+    buffer.update({step + 10_000_000 * k: 'future flood' for k in range(1, 40)})
+    buffer.update({step - 1_000_000 * k: 'stale flood' for k in range(1, 40)})
+    AgentNode._trim(buffer, step)
+    assert len(buffer) == 8 and buffer[step] == 'the step'
+    newest = {k: k for k in range(20)}
+    AgentNode._trim(newest, None)             # no sim seen (hardware): the newest entries stay
+    assert sorted(newest) == list(range(12, 20))

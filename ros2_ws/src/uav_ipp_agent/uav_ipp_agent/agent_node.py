@@ -145,6 +145,7 @@ class AgentNode(Node):
         self._record_complete = False
         self.sim_timeout = float(p['sim_timeout'])
         self._last_sim_wall: float | None = None     # monotonic time of the latest /mission/state
+        self._sim_stamp: int | None = None           # its stamp: the step the lock-step sim is at (ns)
         self.exit_code: int | None = None            # set when the node must end (main returns it)
         self.handled = {'poses': 0, 'images': 0, 'packets': 0}   # messages taken in (drivers bench)
         self._decision_latencies: list[float] = []
@@ -211,7 +212,7 @@ class AgentNode(Node):
         if stamp <= self._last_measured_ns:
             return  # a resend of a measurement already taken
         self._images[stamp] = image
-        self._trim(self._images)
+        self._trim(self._images, self._sim_stamp)
         self._try_measure(stamp)
 
     @guarded
@@ -233,7 +234,7 @@ class AgentNode(Node):
         if stamp == self._last_measured_ns:
             return  # a resend of the measurement already taken
         self._poses[stamp] = position
-        self._trim(self._poses)
+        self._trim(self._poses, self._sim_stamp)
         self._try_measure(stamp)
 
     @guarded
@@ -264,6 +265,7 @@ class AgentNode(Node):
     @guarded
     def on_mission_state(self, msg: MissionState):
         self._last_sim_wall = time.monotonic()
+        self._sim_stamp = stamp_ns(msg.header.stamp)
         if self.uav_id in msg.failed_agents and self.state != AgentStatus.STATE_FAILED:
             self.state = AgentStatus.STATE_FAILED
             self.message = 'the mission marked this UAV failed (it missed a goal timeout)'
@@ -275,8 +277,13 @@ class AgentNode(Node):
             self.publish_status()
 
     @staticmethod
-    def _trim(buffer: dict, keep: int = 8):
-        for stamp in sorted(buffer)[:-keep]:
+    def _trim(buffer: dict, expected: int | None, keep: int = 8):
+        """Keep the `keep` entries stamped nearest the step the sim announced (else the newest): a flood of
+        other stamps, future or past, is what gets dropped, never the step's own image or pose."""
+        if len(buffer) <= keep:
+            return
+        order = sorted(buffer, key=(lambda s: (abs(s - expected), -s)) if expected is not None else (lambda s: -s))
+        for stamp in order[keep:]:
             del buffer[stamp]
 
     def _done_or_failed(self) -> bool:

@@ -367,7 +367,10 @@ class SimNode(SimNodeBase):
                 self.last_resend = now
         elif self.phase == FINISHING and now - self.step_published > self.goal_timeout:
             late = [i for i in self.world.live_agents if not self.done[i]]
-            self.get_logger().warning(f'UAVs {late} did not report DONE within {self.goal_timeout:g} s')
+            self.get_logger().error(f'UAVs {late} did not report DONE within {self.goal_timeout:g} s: marked '
+                                    'failed (their last measurement may be lost)')
+            for i in late:  # 'finished' with no failures only when it is true
+                self.world.fail(i)
             self._finish()
 
     # ---- mission flow ---------------------------------------------------------------------------
