@@ -220,11 +220,8 @@ class WaypointCycle:
                 self._capture_since = now
             elif now - self._capture_since > self.config.waypoint_timeout:
                 self._counts['capture_timeouts'] += 1
-                self._state = CycleState.HOLDING
-                self._pending = None
-                out.finished = True
-                out.event = (f'no usable image within {self.config.waypoint_timeout:g} s of arriving at '
-                             f'{_xyz(self._waypoint)}: holding ({self.core.remaining} steps of the budget given up)')
+                self._hold(out, f'no usable image within {self.config.waypoint_timeout:g} s of arriving at '
+                                f'{_xyz(self._waypoint)}')
             return out
         self._capture_since = None
         if self._state not in (CycleState.FLYING, CycleState.SETTLING) or not now > self._deadline:
@@ -239,12 +236,15 @@ class WaypointCycle:
             out.event = (f'waypoint {_xyz(self._waypoint)} not reached within {timeout:g} s: '
                          f're-commanding (retry {self._retries} of {retries})')
         else:
-            self._state = CycleState.HOLDING
-            self._pending = None
-            out.finished = True
-            out.event = (f'waypoint {_xyz(self._waypoint)} not reached after {retries} retries: holding '
-                         f'({self.core.remaining} steps of the budget given up)')
+            self._hold(out, f'waypoint {_xyz(self._waypoint)} not reached after {retries} retries')
         return out
+
+    def _hold(self, out: CycleOutput, reason: str) -> None:
+        """The fallback: stop commanding, give up the rest of the budget, report it once."""
+        self._state = CycleState.HOLDING
+        self._pending = None
+        out.finished = True
+        out.event = f'{reason}: holding ({self.core.remaining} steps of the budget given up)'
 
     # ---- internals --------------------------------------------------------------------------------
     def _check_stamp(self, stamp, now, counter: str, what: str) -> None:
