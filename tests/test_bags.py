@@ -268,3 +268,85 @@ def test_unknown_types_and_unreadable_files_are_clear_errors(tmp_path):
         BagReader(tmp_path / 'empty_dir')
     with pytest.raises(BagError, match='exists already'):  # never overwrites a recording
         BagWriter(tmp_path / 'empty_dir')
+
+
+def test_a_topic_of_the_wrong_type_is_skipped_with_a_warning_by_every_reader(tmp_path, capsys, ros_env):
+    """An outside node's std_msgs/String on /mission/state and /uav0/comms/out: the recorder records only the
+    mission's type, and analyze / collector --from-bag / play skip a wrong-typed topic with a warning."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    string_cls = store.types['std_msgs/msg/String']
+    with BagWriter(tmp_path / 'mistyped') as writer:
+        for topic in ('/mission/state', '/uav0/comms/out'):
+            writer.add_topic(topic, 'std_msgs/msg/String')
+            writer.write(topic, 1_000, store.serialize_cdr(string_cls(data='not a mission'), 'std_msgs/msg/String'))
+    reader = BagReader(tmp_path / 'mistyped')
+    assert reader.mistyped == {'/mission/state': ('std_msgs/msg/String', 'uav_ipp_msgs/msg/MissionState'),
+                               '/uav0/comms/out': ('std_msgs/msg/String', 'uav_ipp_msgs/msg/CommsPacket')}
+    assert list(reader.decoded()) == []
+    assert 'skipped' in capsys.readouterr().err
+    out = tmp_path / 'analysis'
+    assert analyze_main([str(tmp_path / 'mistyped'), '-o', str(out)]) == 0
+    report = json.loads((out / 'metrics.json').read_text())
+    assert set(report['skipped_topics']) == {'/mission/state', '/uav0/comms/out'}
+    result = subprocess.run([str(BIN / 'collector'), '--from-bag', str(tmp_path / 'mistyped'), '-o',
+                             str(tmp_path / 'episodes')], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and 'Traceback' not in result.stderr, result.stderr
+    assert 'skipped' in result.stderr
+    # the recorder, live: a String publisher on /mission/state first, the mission's publisher afterwards
+    import rclpy
+    from std_msgs.msg import String
+    from uav_ipp_msgs.msg import MissionState
+    recorder = start([BIN / 'record', '-o', tmp_path / 'live', '--discovery-period', '0.2'], ros_env,
+                     tmp_path / 'record.log')
+    nodes, contexts = [], []
+    for name in ('outsider', 'sim'):  # two participants: one DDS participant cannot offer both types of a topic
+        context = rclpy.context.Context()
+        rclpy.init(context=context, domain_id=int(ros_env['ROS_DOMAIN_ID']))
+        contexts.append(context)
+        nodes.append(rclpy.create_node(name, context=context))
+    try:
+        bad = nodes[0].create_publisher(String, '/mission/state', 10)
+        wait_for(lambda: 'not recorded' in (tmp_path / 'record.log').read_text(), 30, 'the recorder to refuse it')
+        good = nodes[1].create_publisher(MissionState, '/mission/state', 10)
+        wait_for(lambda: bad.get_subscription_count() == 0 and good.get_subscription_count() > 0, 30,
+                 'the recorder to subscribe to the mission type')
+        for _ in range(5):
+            bad.publish(String(data='noise'))
+            good.publish(MissionState(step=3, seed=7))
+            time.sleep(0.1)
+        time.sleep(1.0)
+    finally:
+        assert stop(recorder) == 0
+        for node, context in zip(nodes, contexts):
+            node.destroy_node()
+            rclpy.shutdown(context=context)
+    live = BagReader(tmp_path / 'live')
+    assert live.topics['/mission/state'].msgtype == 'uav_ipp_msgs/msg/MissionState' and not live.mistyped
+    assert [msg.step for _, msg in live.decoded(['/mission/state'])][:1] == [3]
+
+
+@pytest.mark.parametrize('keep', [0.3, 0.6, 0.9, 0.999])
+def test_a_finalized_bag_cut_at_any_byte_is_read_up_to_its_last_complete_message(tmp_path, keep):
+    """A copy interrupted or a full disk cuts a finalized bag anywhere: it reads like a killed recorder's bag
+    (complete False, the intact prefix of its messages), never an error."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    string_cls = store.types['std_msgs/msg/String']
+    full = tmp_path / 'full'
+    with BagWriter(full, compression='none') as writer:
+        writer.add_topic('/chatter', 'std_msgs/msg/String')
+        for i in range(400):
+            writer.write('/chatter', 1_000 + i, store.serialize_cdr(string_cls(data=f'message {i:04d}'),
+                                                                    'std_msgs/msg/String'))
+            if i % 50 == 49:
+                writer.flush()
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    (cut / 'metadata.yaml').write_bytes((full / 'metadata.yaml').read_bytes())
+    (mcap,) = full.glob('*.mcap')
+    data = mcap.read_bytes()
+    (cut / mcap.name).write_bytes(data[:int(len(data) * keep)])
+    reader = BagReader(cut)
+    assert not reader.complete and reader.truncated_bytes > 0
+    texts = [msg.data for _, msg in reader.decoded(['/chatter'])]
+    assert texts == [f'message {i:04d}' for i in range(len(texts))]        # an intact prefix, in order
+    assert 0 < len(texts) <= 400 if keep > 0.5 else len(texts) < 400

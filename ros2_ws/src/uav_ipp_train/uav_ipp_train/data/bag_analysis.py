@@ -79,6 +79,7 @@ class MissionRecording:
     duplicate_packets: int = 0
     empty_packets: int = 0
     states: list = field(default_factory=list)         # dicts of MissionState
+    mistyped: dict = field(default_factory=dict)       # topic -> (type in the bag, expected type): skipped
 
 
 def _grid_info(msg) -> GridInfo:
@@ -123,7 +124,7 @@ def load_recording(path) -> MissionRecording:
     """Read a mission bag (finalized or not) into a MissionRecording."""
     reader = BagReader(path)
     rec = MissionRecording(str(path), reader.complete, reader.truncated_bytes,
-                           {name: t.count for name, t in reader.topics.items()})
+                           {name: t.count for name, t in reader.topics.items()}, mistyped=reader.mistyped)
     poses, path_msgs, seen_packets = {}, {}, set()
     wanted = [t for t in reader.topics if t in (TRUTH_TOPIC, INTEREST_TOPIC, STATE_TOPIC) or _UAV_TOPIC.match(t)]
     with reader:
@@ -234,6 +235,7 @@ def analyze(rec: MissionRecording, clip: float) -> tuple[dict, dict]:
     agent_logodds = {uav: occupancy_to_logodds(v, clip) for uav, v in sorted(rec.agent_maps.items())}
     result = {
         'bag': rec.bag, 'bag_complete': rec.complete, 'truncated_bytes': rec.truncated_bytes,
+        'skipped_topics': {t: {'type': found, 'expected': expected} for t, (found, expected) in rec.mistyped.items()},
         'topics': rec.topic_counts, 'has_ground_truth': rec.truth is not None, 'interest_source': interest_source,
         'logodds_clip': clip, 'grid': None if rec.grid is None else vars(rec.grid) | {'origin': list(rec.grid.origin)},
     }

@@ -20,6 +20,7 @@ import os
 import pathlib
 import re
 import struct
+import sys
 from dataclasses import dataclass, field
 from typing import Iterable, Iterator, Sequence
 
@@ -33,6 +34,34 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 # Topics of a mission graph (docs/architecture.md): per-UAV namespaces, mission state, sim-only
 # ground truth, training transitions, the sim clock and tf.
 MISSION_TOPIC_PATTERN = r'^/(clock|tf|tf_static|mission/.+|ground_truth/.+|train/.+|uav\d+/.+)$'
+# The type every mission topic must have (what the graph's nodes publish). A topic of another type in a bag
+# (an outside node publishing, say, std_msgs/String on /mission/state) is skipped by every reader with a
+# warning; the recorder warns and records the expected type when a topic has several.
+MISSION_TOPIC_TYPES = (
+    (r'^/clock$', 'rosgraph_msgs/msg/Clock'),
+    (r'^/tf(_static)?$', 'tf2_msgs/msg/TFMessage'),
+    (r'^/mission/state$', 'uav_ipp_msgs/msg/MissionState'),
+    (r'^/ground_truth/(map|interest)$', 'nav_msgs/msg/OccupancyGrid'),
+    (r'^/ground_truth/poses$', 'geometry_msgs/msg/PoseArray'),
+    (r'^/train/transitions$', 'uav_ipp_msgs/msg/Transition'),
+    (r'^/uav\d+/camera/image_raw$', 'sensor_msgs/msg/Image'),
+    (r'^/uav\d+/camera/camera_info$', 'sensor_msgs/msg/CameraInfo'),
+    (r'^/uav\d+/(pose|goal_pose)$', 'geometry_msgs/msg/PoseStamped'),
+    (r'^/uav\d+/comms/(in|out)$', 'uav_ipp_msgs/msg/CommsPacket'),
+    (r'^/uav\d+/map$', 'nav_msgs/msg/OccupancyGrid'),
+    (r'^/uav\d+/path$', 'nav_msgs/msg/Path'),
+    (r'^/uav\d+/status$', 'uav_ipp_msgs/msg/AgentStatus'),
+)
+
+
+def expected_type(topic: str) -> str | None:
+    """The type a mission topic must have (None for topics outside the mission's schema)."""
+    for pattern, msgtype in MISSION_TOPIC_TYPES:
+        if re.match(pattern, topic):
+            return msgtype
+    return None
+
+
 BAG_VERSION = 9  # what ROS 2 Jazzy's rosbag2 writes (and reads, with 1..8)
 _BUILTIN_FIELD_TYPES = {'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
                         'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring', 'time', 'duration'}
@@ -276,10 +305,21 @@ class BagReader:
         self.topics: dict[str, BagTopic] = {}
         self.truncated_bytes = 0
         self.truncation_error = ''
+        self._warned: set[str] = set()
         self._messages: list[BagMessage] | None = None
         self.complete = self.path.is_dir() and (self.path / 'metadata.yaml').is_file()
         if self.complete:
-            self._open_indexed()
+            try:
+                self._open_indexed()
+            except BagError as error:
+                # a finalized bag cut short (copy interrupted, disk full): read it as a killed recorder's
+                mcap = sorted(self.path.glob('*.mcap'))
+                if not mcap:
+                    raise
+                self.complete = False
+                self.topics = {}
+                self._scan_mcap(mcap[0])
+                self.truncation_error = self.truncation_error or str(error)
         else:
             self._scan_mcap(_mcap_file(self.path))
         self.store = get_typestore(Stores.EMPTY)
@@ -368,8 +408,27 @@ class BagReader:
         """The message as a rosbags dataclass (fields named as in the .msg)."""
         return self.store.deserialize_cdr(message.data, message.msgtype)
 
+    @property
+    def mistyped(self) -> dict[str, tuple[str, str]]:
+        """topic -> (type in the bag, type the mission schema expects) for the topics that do not match."""
+        found = {}
+        for name, topic in self.topics.items():
+            expected = expected_type(name)
+            if expected is not None and topic.msgtype != expected:
+                found[name] = (topic.msgtype, expected)
+        return found
+
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[BagMessage, object]]:
-        for message in self.messages(topics):
+        """(message, decoded) in timestamp order; topics whose type is not the mission schema's are skipped,
+        with one warning each (`mistyped` lists them)."""
+        mistyped = self.mistyped
+        for name in sorted(set(mistyped) & (set(self.topics) if topics is None else set(topics))):
+            if name not in self._warned:
+                self._warned.add(name)
+                print(f'bag: {self.path}: {name} is {mistyped[name][0]}, not {mistyped[name][1]}: skipped',
+                      file=sys.stderr)
+        wanted = [t for t in (self.topics if topics is None else topics) if t not in mistyped]
+        for message in self.messages(wanted):
             yield message, self.decode(message)
 
     def close(self) -> None:

@@ -61,6 +61,11 @@ class BagPlayer(Node):
                 continue
             if clock_hz > 0 and topic.name == '/clock':
                 continue  # the player's own /clock replaces the recorded one
+            if topic.name in bag.mistyped:
+                found, expected = bag.mistyped[topic.name]
+                self.get_logger().warning(f'not playing {topic.name}: it is {found} in the bag, the mission\'s '
+                                          f'{topic.name} is {expected}')
+                continue
             try:
                 cls = message_class(topic.msgtype)
             except (ImportError, AttributeError, ValueError) as exc:

@@ -33,7 +33,15 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
-from uav_ipp_train.data.bag_io import MISSION_TOPIC_PATTERN, BagError, BagWriter, MessageTypes, make_qos, recover_bag
+from uav_ipp_train.data.bag_io import (
+    MISSION_TOPIC_PATTERN,
+    BagError,
+    BagWriter,
+    MessageTypes,
+    expected_type,
+    make_qos,
+    recover_bag,
+)
 
 SUBSCRIPTION_DEPTH = 1000  # the recorder must never be the one that drops messages
 
@@ -82,6 +90,7 @@ class BagRecorder(Node):
             'recorder': 'uav_ipp_train record', 'started': datetime.datetime.now().isoformat(timespec='seconds')})
         self._recorded: dict[str, object] = {}
         self._refused: dict[str, str] = {}
+        self._mistyped: set[str] = set()      # topics seen only with a type the mission schema does not allow
         self.flushes = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._started = time.monotonic()
@@ -108,7 +117,15 @@ class BagRecorder(Node):
             publishers = self.get_publishers_info_by_topic(topic)
             if not publishers:
                 continue  # only subscribers so far: the publishers' QoS decides ours
-            msgtype = types[0]
+            expected = expected_type(topic)
+            if expected is not None and expected not in types:
+                if topic not in self._mistyped:  # not refused for good: the mission's publisher may come later
+                    self._mistyped.add(topic)
+                    self.get_logger().error(f'{topic} is published as {types}, the mission\'s {topic} is {expected}: '
+                                            'not recorded until a publisher of that type appears')
+                continue
+            msgtype = expected or types[0]
+            publishers = [p for p in publishers if p.topic_type == msgtype] or publishers
             if len(types) > 1:
                 self.get_logger().warning(f'{topic} has several types {types}; recording {msgtype}')
             try:
