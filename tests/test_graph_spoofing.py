@@ -49,3 +49,7 @@ def test_spoofed_poses_and_goals_change_nothing_and_are_counted(tmp_path, ros_en
     assert int(sim['rejected_goals'][1]) == int(sim['duplicate_goals'][1]) == 0 and int(sim['invalid_goals'][0]) == 0
     assert int(agents[0]['rejected_poses']) >= 10 and int(agents[1]['rejected_poses']) == 0
     assert int(clean_sim['rejected_goals'].sum()) == int(clean_agents[0]['rejected_poses']) == 0
+    # the outside publisher on /uav0/pose and /uav0/goal_pose is seen and counted, not only its messages
+    assert int(sim['publisher_alarms']) >= 1 and int(agents[0]['publisher_alarms']) >= 2
+    assert int(clean_sim['publisher_alarms']) == 0 and all(int(a['publisher_alarms']) == 0 for a in clean_agents)
+    assert 'ALARM' in (tmp_path / 'spoofed' / 'logs' / 'uav0.log').read_text()

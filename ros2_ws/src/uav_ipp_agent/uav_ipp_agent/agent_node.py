@@ -44,6 +44,7 @@ from uav_ipp_msgs.msg import AgentStatus, CommsPacket, MissionState
 
 from . import qos
 from .atomic_files import atomic_write
+from .graph_watch import PublisherWatch
 from .mission import MissionConfigError
 from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
 from .packets import pack_patches
@@ -174,6 +175,10 @@ class AgentNode(Node):
         self.create_subscription(MissionState, '/mission/state', self.on_mission_state, qos.LATCHED)
         self.create_timer(0.05, self.on_tick, clock=WALL_CLOCK)
         self.create_timer(float(p['status_period']), self.publish_status, clock=WALL_CLOCK)
+        own = f'/uav{self.uav_id}'
+        self.watch = PublisherWatch(self, ['/mission/state'] + [f'{own}/{kind}' for kind in (
+            'pose', 'camera/image_raw', 'comms/in', 'goal_pose', 'status')])
+        self.create_timer(1.0, self._watch, clock=WALL_CLOCK)
         self._camera_info_warned = False
         self._log_budget: dict[str, tuple[float, int]] = {}
         self.internal_errors = 0
@@ -394,6 +399,11 @@ class AgentNode(Node):
             self.core.close_round(self.core.step)
             self._try_decide()
 
+    def _watch(self):
+        if self.watch.check():
+            self.message = f'ALARM: {self.watch.last_alarm}'
+            self.publish_status()
+
     def _sim_lost(self):
         """No mission state for sim_timeout: keep what was collected and end (exit code 3)."""
         self.message = (f'the sim is gone: no /mission/state for {self.sim_timeout:g} s; record written, '
@@ -437,6 +447,7 @@ class AgentNode(Node):
                      'own_patch_step': np.asarray([s for s, _ in self._own_patches], np.int64),
                      **pack_patches([p for _, p in self._own_patches], 'own_patch_'),
                      'decision_latency_s': np.asarray(self._decision_latencies, np.float64),
+                     'publisher_alarms': np.int64(self.watch.alarms),
                      'wall_s_mission': np.float64(time.monotonic() - self._wall_ready),
                      **{f'handled_{kind}': np.int64(count) for kind, count in self.handled.items()}}
             if self.cycle is not None:

@@ -39,6 +39,7 @@ from uav_ipp_msgs.msg import CommsPacket, MissionState
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
 
@@ -112,6 +113,8 @@ class CommsRelayNode(Node):
         self.create_subscription(MissionState, 'mission/state', self.on_state, qos.LATCHED)
         self.create_subscription(PoseArray, 'ground_truth/poses', self.on_poses, qos.LATCHED)
         self.create_timer(0.02, self.on_tick, clock=WALL_CLOCK)
+        self.watch = PublisherWatch(self, [f'/uav{i}/comms/out' for i in range(n)])
+        self.create_timer(1.0, self.watch.check, clock=WALL_CLOCK)
         self.get_logger().info(f'relaying {n} UAVs: range {self.mission.comms.range:g} m, link failure '
                                f'{self.mission.comms.failure_rate:g}, drop {self.drop_probability:g}, '
                                f'latency {self.latency:g} s')
@@ -297,7 +300,7 @@ class CommsRelayNode(Node):
         if not self.record_path:
             return
         sizes = np.asarray(self.packet_bytes, dtype=np.float64)
-        record = {'counts': self.counts, 'drop_probability': self.drop_probability, 'latency_s': self.latency,
+        record = {'counts': self.counts, 'publisher_alarms': self.watch.alarms, 'drop_probability': self.drop_probability, 'latency_s': self.latency,
                   'packet_bytes_mean': float(sizes.mean()) if sizes.size else 0.0,
                   'packet_bytes_max': int(sizes.max()) if sizes.size else 0,
                   'bytes_per_step': {str(k): v for k, v in sorted(self.step_bytes.items())},

@@ -54,6 +54,7 @@ from uav_ipp_msgs.msg import AgentStatus, MissionState
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.lattice import HOLD
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.ros_messages import (
@@ -169,6 +170,9 @@ class SimNodeBase(Node):
                                      qos.STATUS_WATCH)
         self.truth_pub.publish(occupancy_grid(truth.astype(np.float32), self.mission, time_msg(0)))
         self.interest_pub.publish(occupancy_grid(interest, self.mission, time_msg(0)))
+        self.watch = PublisherWatch(self, ['/mission/state'] + [f'/uav{i}/{kind}' for i in range(n)
+                                                                for kind in ('goal_pose', 'status')])
+        self.create_timer(1.0, self.watch.check)
         self.tf_static_pub.publish(TFMessage(transforms=[
             transform(base_link(i), camera_frame(i), time_msg(0), (0.0, 0.0, 0.0), CAMERA_IN_BASE_LINK)
             for i in range(n)]))
@@ -238,6 +242,7 @@ class SimNodeBase(Node):
         if not self.record_path:
             return
         record.update(rejected_goals=self.rejected_goals, duplicate_goals=self.duplicate_goals,
+                      publisher_alarms=np.int64(self.watch.alarms),
                       wall_node_start=np.float64(self.node_start_wall), wall_start=np.float64(self.wall_start),
                       wall_end=np.float64(self.wall_end), phase=np.str_(self.phase),
                       area_size=np.float64(self.mission.area_size))

@@ -25,7 +25,8 @@ from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_agent.packets import fuse_patches, unpack_patches
 from uav_ipp_sim.metrics import mission_metrics
 
-AGENT_COUNTERS = ('rejected_images', 'rejected_poses', 'rejected_packets', 'fused_packets', 'duplicate_packets')
+AGENT_COUNTERS = ('rejected_images', 'rejected_poses', 'rejected_packets', 'fused_packets', 'duplicate_packets',
+                  'publisher_alarms')
 
 
 def _load_npz(path: pathlib.Path) -> dict:
@@ -118,7 +119,9 @@ def summarize(run: dict) -> dict:
     return {
         'mission': {'seed': int(m['seed']), 'scenario': str(m['scenario']), 'n_agents': int(m['n_agents']),
                     'budget': int(m['budget']), 'steps': int(m['steps']), 'phase': str(m['phase']),
-                    'failed_agents': m['failed_agents'].tolist(), 'invalid_goals': m['invalid_goals'].tolist()},
+                    'failed_agents': m['failed_agents'].tolist(), 'invalid_goals': m['invalid_goals'].tolist(),
+                    'publisher_alarms': int(m.get('publisher_alarms', 0)),
+                    'rejected_goals': [int(v) for v in m.get('rejected_goals', [])]},
         'global': mission_metrics(m['global_logodds'], truth, interest, seen),
         'agents': agents,
         'roi_entropy_per_step': roi,
