@@ -296,7 +296,11 @@ class AgentNode(Node):
 
     # ---- drivers mode: the waypoint cycle -----------------------------------------------------------
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        """The agent's clock, never behind the newest pose it accepted: under a sim, /clock can reach a busy
+        agent after the poses stamped with it, which must not make them look like they come from the future."""
+        clock = self.get_clock().now().nanoseconds * 1e-9
+        newest = self.cycle.newest_pose_stamp if self.cycle is not None else None
+        return clock if newest is None else max(clock, newest)
 
     def _cycle_input(self, feed):
         """Feed one input to the waypoint cycle and act on what it says (publish, log, finish)."""

@@ -159,6 +159,11 @@ class WaypointCycle:
         return self._positions[-1].copy() if self._positions else None
 
     @property
+    def newest_pose_stamp(self) -> float | None:
+        """Stamp of the newest accepted pose sample (None before the first)."""
+        return self._stamps[-1] if self._stamps else None
+
+    @property
     def pose_buffer(self) -> list[tuple[float, np.ndarray]]:
         """The buffered (stamp, position) samples, oldest first (a copy)."""
         return [(t, p.copy()) for t, p in zip(self._stamps, self._positions, strict=True)]
