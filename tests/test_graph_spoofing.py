@@ -19,9 +19,10 @@ OVERRIDES = ['seed=11', 'n_agents=2', 'budget=5']
 
 
 def fly(run_dir, ros_env, spoof: bool):
-    spoofer = subprocess.Popen([sys.executable, str(SPOOFER), '--uav', '0', '--timeout', '80'], env=ros_env,
+    spoofer = subprocess.Popen([sys.executable, str(SPOOFER), '--uav', '0', '--timeout', '80', '--n-agents', '2'],
+                               env=ros_env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) if spoof else None
-    mission = start_mission(run_dir, ros_env, OVERRIDES, '--planner', 'greedy')
+    mission = start_mission(run_dir, ros_env, OVERRIDES, '--planner', 'greedy', *(('--observers', '1') if spoof else ()))
     output, _ = finish(mission, run_dir)
     assert mission.returncode == 0, output
     sent = None

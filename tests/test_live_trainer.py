@@ -37,9 +37,28 @@ def wait_for_rounds(path: pathlib.Path, rounds: int, trainer, timeout: float = 9
             history = json.loads(path.read_text())
             if len(history) >= rounds:
                 return history
-        assert trainer.poll() is None, trainer.communicate()[0]
+        assert trainer.poll() is None, f'the trainer ended:\n{trainer.log.read_text()}'
         time.sleep(0.5)
-    raise AssertionError(f'no round {rounds} in {path}')
+    raise AssertionError(f'no round {rounds} in {path}; trainer log:\n{trainer.log.read_text()}')
+
+
+def start_trainer(tmp_path, ros_env, *args):
+    """The trainer node as its own process; its output goes to tmp_path / trainer.log (`.log`)."""
+    log = tmp_path / 'trainer.log'
+    process = subprocess.Popen([str(executable_path('uav_ipp_train', 'trainer')), *map(str, args)], env=ros_env,
+                               stdout=log.open('w'), stderr=subprocess.STDOUT, text=True)
+    process.log = log
+    return process
+
+
+def stop_trainer(trainer) -> str:
+    trainer.send_signal(signal.SIGINT)
+    try:
+        trainer.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        trainer.kill()
+        trainer.wait()
+    return trainer.log.read_text()
 
 
 def test_trainer_learns_from_the_live_graph_and_the_agents_fly_its_policy(tmp_path, ros_env):
@@ -47,10 +66,8 @@ def test_trainer_learns_from_the_live_graph_and_the_agents_fly_its_policy(tmp_pa
     mission_file = tmp_path / 'mission.yaml'
     mission_file.write_text(yaml.safe_dump(parameters))
     dataset, policy_out = tmp_path / 'live', tmp_path / 'live.pt'
-    trainer = subprocess.Popen([str(executable_path('uav_ipp_train', 'trainer')), '-o', str(dataset),
-                                '--policy-out', str(policy_out), '--mission', str(mission_file), '--every', '1',
-                                '--updates', '2'], env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
+    trainer = start_trainer(tmp_path, ros_env, '-o', dataset, '--policy-out', policy_out, '--mission', mission_file,
+                            '--every', '1', '--updates', '2')
     try:
         # mission 1 on the shipped policy, recorded: the trainer's episode is the bag's episode
         fly(tmp_path / 'run1', mission_file, ros_env, '--record')
@@ -80,12 +97,7 @@ def test_trainer_learns_from_the_live_graph_and_the_agents_fly_its_policy(tmp_pa
         assert again.info['trainer']['init_critic'] == first[0]['critic']
         assert len(list(EpisodeDataset(dataset))) == 2
     finally:
-        trainer.send_signal(signal.SIGINT)
-        try:
-            output, _ = trainer.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            trainer.kill()
-            output, _ = trainer.communicate()
+        output = stop_trainer(trainer)
     assert '2 missions, 2 episode files, 2 rounds' in output, output
 
 
@@ -104,16 +116,13 @@ def test_trainer_learns_an_adr_policy_from_the_encoder_features_its_agents_saw(t
     mission_file = tmp_path / 'mission.yaml'
     mission_file.write_text(yaml.safe_dump(parameters))
     policy_out = tmp_path / 'adr.pt'
-    trainer = subprocess.Popen([str(executable_path('uav_ipp_train', 'trainer')), '-o', str(tmp_path / 'live'),
-                                '--policy-out', str(policy_out), '--mission', str(mission_file), '--init-policy',
-                                str(initial), '--updates', '1'], env=ros_env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
+    trainer = start_trainer(tmp_path, ros_env, '-o', tmp_path / 'live', '--policy-out', policy_out, '--mission',
+                            mission_file, '--init-policy', initial, '--updates', '1')
     try:
         fly(tmp_path / 'run', mission_file, ros_env, '--policy', str(initial))
         wait_for_rounds(pathlib.Path(str(policy_out) + '.rounds.json'), 1, trainer)
     finally:
-        trainer.send_signal(signal.SIGINT)
-        trainer.communicate(timeout=20)
+        stop_trainer(trainer)
     (episode,) = list(EpisodeDataset(tmp_path / 'live'))
     assert episode['map_features'].shape == (2, 2, 4, 11, 11) and np.isfinite(episode['map_features']).all()
     exported = ActorPolicy.load(policy_out)

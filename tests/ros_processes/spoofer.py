@@ -18,7 +18,8 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
-from uav_ipp_msgs.msg import MissionState
+from sensor_msgs.msg import Image
+from uav_ipp_msgs.msg import CommsPacket, MissionState
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.ros_messages import pose_stamped, position_of, stamp_ns, time_msg
@@ -28,6 +29,7 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument('--uav', type=int, default=0)
     parser.add_argument('--timeout', type=float, default=80.0)
+    parser.add_argument('--n-agents', type=int, default=2)
     args = parser.parse_args()
     rclpy.init()
     node = Node('spoofer')
@@ -59,6 +61,12 @@ def main() -> int:
         sent['duplicates'] += 1
 
     node.create_subscription(PoseStamped, f'{ns}/goal_pose', on_goal, qos.COMMAND)
+    # counted by the sim as an observer (mission --observers 1): the mission starts only once it listens
+    for i in range(args.n_agents):
+        node.create_subscription(Image, f'/uav{i}/camera/image_raw', lambda msg: None, qos_profile_sensor_data)
+        node.create_subscription(CommsPacket, f'/uav{i}/comms/out', lambda msg: None, qos.COMMS)
+        if i != args.uav:
+            node.create_subscription(PoseStamped, f'/uav{i}/goal_pose', lambda msg: None, qos.COMMAND)
     deadline = time.monotonic() + args.timeout
     while time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.01)

@@ -163,7 +163,7 @@ class AgentNode(Node):
         self._path = Path()
         self._path.header.frame_id = 'map'
 
-        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', qos.COMMAND)
+        self.goal_pub = self.create_publisher(PoseStamped, 'goal_pose', qos.COMMAND_OUT)
         self.comms_pub = self.create_publisher(CommsPacket, 'comms/out', qos.COMMS)
         self.map_pub = self.create_publisher(OccupancyGrid, 'map', qos.LATCHED)
         self.path_pub = self.create_publisher(Path, 'path', qos.LATCHED)

@@ -8,14 +8,22 @@ This and the `*_node.py` modules are the only places in the packages that import
 |                  | so any real driver's publisher matches)                          |
 | SENSOR_RELIABLE  | the lock-step sim's camera and pose publishers (a lost frame would |
 |                  | stall a step; compatible with SENSOR subscribers)                |
-| COMMAND          | goal_pose, both ends                                             |
+| COMMAND          | goal_pose subscriptions (the sim, a flight-controller bridge)     |
+| COMMAND_OUT      | the agent's goal_pose publisher: keeps its last goals for readers |
+|                  | that match late (recorder, trainer); volatile readers get none   |
 | COMMS            | comms/out and comms/in, both ends (bursts of a whole team round)  |
+| COMMS_OUT        | the relay's comms/in publishers, keeping history like COMMAND_OUT |
+| OBSERVER_HISTORY | an observer's goal_pose / comms/in subscriptions: gets what was   |
+|                  | sent before its reader matched the writer                        |
 | LATCHED          | maps, paths, status, mission state, ground truth: late joiners    |
 |                  | get the last message                                             |
 | STATUS_WATCH     | subscriptions that must see every status change, not only the last |
 | CLOCK            | /clock                                                           |
 | TRANSITIONS      | /train/transitions (a whole team step arrives at once)            |
 | TF, TF_STATIC    | /tf and /tf_static, as tf2_ros broadcasters offer them            |
+| OBSERVER_SENSOR  | an observer's camera / pose subscriptions (the live trainer): best |
+|                  | effort like SENSOR, with a queue deep enough that a slow callback  |
+|                  | never drops a frame                                                |
 """
 from __future__ import annotations
 
@@ -31,10 +39,15 @@ def _reliable(depth: int, latched: bool = False) -> QoSProfile:
 SENSOR = qos_profile_sensor_data
 SENSOR_RELIABLE = _reliable(10)
 COMMAND = _reliable(10)
+COMMAND_OUT = _reliable(10, latched=True)
 COMMS = _reliable(100)
+COMMS_OUT = _reliable(100, latched=True)
 LATCHED = _reliable(1, latched=True)
 STATUS_WATCH = _reliable(10, latched=True)
 CLOCK = _reliable(10)
 TRANSITIONS = _reliable(1000)
 TF = _reliable(100)
 TF_STATIC = _reliable(1, latched=True)
+OBSERVER_SENSOR = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.BEST_EFFORT,
+                             durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
+OBSERVER_HISTORY = _reliable(1000, latched=True)

@@ -106,7 +106,7 @@ class CommsRelayNode(Node):
         self.packet_bytes: list[int] = []
         self.step_bytes: dict[int, int] = {}
         self.record_written = False
-        self.in_pubs = [self.create_publisher(CommsPacket, f'uav{i}/comms/in', qos.COMMS) for i in range(n)]
+        self.in_pubs = [self.create_publisher(CommsPacket, f'uav{i}/comms/in', qos.COMMS_OUT) for i in range(n)]
         for i in range(n):
             self.create_subscription(CommsPacket, f'uav{i}/comms/out', lambda data, i=i: self.on_packet(i, data),
                                      qos.COMMS, raw=True)

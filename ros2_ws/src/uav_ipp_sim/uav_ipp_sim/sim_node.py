@@ -239,6 +239,7 @@ class SimNodeBase(Node):
         self.write_record()
 
     def _write(self, record: dict):
+        self.watch.check()  # a short mission may end between two periodic checks
         if not self.record_path:
             return
         record.update(rejected_goals=self.rejected_goals, duplicate_goals=self.duplicate_goals,
@@ -385,6 +386,7 @@ class SimNode(SimNodeBase):
         startup = time.monotonic() - self.started
         self.get_logger().info(f'starting: UAVs {self.world.live_agents} (start-up {startup:.1f} s)')
         self.phase = RUNNING
+        self.watch.check()
         self._publish_step()
 
     def _publish_step(self):
@@ -581,6 +583,7 @@ class DriversSimNode(SimNodeBase):
         self.get_logger().info(f'starting: UAVs {np.flatnonzero(self.live).tolist()} '
                                f'(start-up {time.monotonic() - self.started:.1f} s)')
         self.phase = RUNNING
+        self.watch.check()
         self.publish_state(MissionState.PHASE_RUNNING)
 
     def _finish(self):

@@ -67,9 +67,14 @@ class TrainerNode(Node):
         self.history: list[dict] = []
         n = self.config.n_agents
         for i in range(n):
-            for kind, msg_type, profile in (('camera/image_raw', Image, qos.SENSOR), ('pose', PoseStamped, qos.SENSOR),
-                                            ('goal_pose', PoseStamped, qos.COMMAND),
-                                            ('comms/in', CommsPacket, qos.COMMS)):
+            # deep queues: the rebuild needs every step's image, pose, goal and packets, and a round of
+            # updates or a busy machine must not make the subscriptions drop any. The sim waits for this
+            # node's readers (mission --observers), but the agents' goal_pose and the relay's comms/in writers
+            # may match them later: those keep history (qos.COMMAND_OUT / COMMS_OUT) that these readers get
+            for kind, msg_type, profile in (('camera/image_raw', Image, qos.OBSERVER_SENSOR),
+                                            ('pose', PoseStamped, qos.OBSERVER_SENSOR),
+                                            ('goal_pose', PoseStamped, qos.OBSERVER_HISTORY),
+                                            ('comms/in', CommsPacket, qos.OBSERVER_HISTORY)):
                 topic = f'/uav{i}/{kind}'
                 self.create_subscription(msg_type, topic, lambda msg, topic=topic: self.inputs.add(topic, msg),
                                          profile)
@@ -81,14 +86,15 @@ class TrainerNode(Node):
                                f'mission(s) -> {args.policy_out}')
 
     def on_state(self, msg: MissionState) -> None:
-        phase = int(msg.phase)
-        if phase in (MissionState.PHASE_WAITING, MissionState.PHASE_RUNNING) and \
-                self.mission_phase in (None, MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED) and \
-                phase != self.mission_phase:
-            self.inputs = MissionInputs(self.config.n_agents)   # a new mission starts
+        phase, ended = int(msg.phase), (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED)
+        if phase not in ended and self.mission_phase in ended:
+            # a new mission after the last one ended. Its WAITING state is latched and comes seconds before
+            # its first image, so nothing of it is lost; the first mission's inputs are never reset (its
+            # first state may be taken after its first images).
+            self.inputs = MissionInputs(self.config.n_agents)
+        if phase not in ended:
             self.assembler.mission_info.update(seed=int(msg.seed), scenario=str(msg.scenario))
-        if phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED) and \
-                self.mission_phase not in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED, None):
+        elif self.mission_phase is not None and self.mission_phase not in ended:
             self.mission_phase = phase
             self.finish_mission(int(msg.seed))
         self.mission_phase = phase
@@ -107,7 +113,9 @@ class TrainerNode(Node):
             if episode.complete:
                 self.fresh.append(episode)
         if not episodes:
-            self.get_logger().warning(f'mission {self.missions} (seed {seed}): no transitions could be rebuilt')
+            got = {uav: {k: len(v) for k, v in box.items()} for uav, box in self.inputs.per_uav.items()}
+            self.get_logger().warning(f'mission {self.missions} (seed {seed}): no transitions could be rebuilt '
+                                      f'from what arrived: {got}')
         if self.fresh and self.missions % self.args.every == 0:
             self.train_round()
 
