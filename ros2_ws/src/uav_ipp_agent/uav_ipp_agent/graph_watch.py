@@ -26,7 +26,10 @@ class PublisherWatch:
         """New alarms since the last call, one line each (also logged as errors)."""
         lines = []
         for topic in self.topics:
-            publishers = self.node.get_publishers_info_by_topic(topic)
+            try:
+                publishers = self.node.get_publishers_info_by_topic(topic)
+            except Exception:  # noqa: BLE001 - the context is shutting down (a signal): nothing to watch any more
+                return lines
             if len(publishers) <= 1:
                 continue
             names = sorted(f'{p.node_namespace.rstrip("/")}/{p.node_name}' for p in publishers)

@@ -26,6 +26,7 @@ import argparse
 import json
 import signal
 import sys
+import time
 
 import rclpy
 from geometry_msgs.msg import PoseStamped
@@ -43,6 +44,8 @@ from uav_ipp_agent.onboard import DEFAULT_POLICY
 from uav_ipp_train.data.bag_transitions import MissionInputs, episodes_from_inputs
 from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_dataset_info, write_episode
 from uav_ipp_train.learning.offline import CriticArtifactError, offline_updates, save_critic
+
+FINISH_GRACE_S = 1.0   # s after a mission's end state before its episode is rebuilt
 
 
 class TrainerNode(Node):
@@ -78,16 +81,40 @@ class TrainerNode(Node):
                 topic = f'/uav{i}/{kind}'
                 self.create_subscription(msg_type, topic, lambda msg, topic=topic: self.inputs.add(topic, msg),
                                          profile)
-            # counted by the sim as an observer of the team's radio (module doc); the data comes from comms/in
-            self.create_subscription(CommsPacket, f'/uav{i}/comms/out', lambda msg: None, qos.COMMS)
         self.create_subscription(MissionState, '/mission/state', self.on_state, qos.STATUS_WATCH)
+        # The sim starts once it counts this node as an observer of every UAV's comms/out. Those readers are
+        # created only when this node sees every agent's goal_pose writer and the relay's comms/in writers, so
+        # that the mission cannot start before the writers whose data the rebuild needs are matched.
+        self._observing = False
+        self.create_timer(0.2, self._announce)
+        self._finish_due: tuple[float, int] | None = None   # (monotonic time, seed) of a pending rebuild
+        self.create_timer(0.2, self._finish_when_due)
         self.get_logger().info(f'training {args.init_policy} ({self.policy.spec.encoder_kind} encoder) from the '
                                f'graph of {n} UAVs: episodes -> {args.output}, a round every {args.every} '
                                f'mission(s) -> {args.policy_out}')
 
+    def _announce(self) -> None:
+        if self._observing:
+            return
+        n = self.config.n_agents
+        if all(self.count_publishers(f'/uav{i}/goal_pose') >= 1 and self.count_publishers(f'/uav{i}/comms/in') >= 1
+               for i in range(n)):
+            for i in range(n):
+                self.create_subscription(CommsPacket, f'/uav{i}/comms/out', lambda msg: None, qos.COMMS)
+            self._observing = True
+            self.get_logger().info('every agent and the relay are matched: observing')
+
+    def _finish_when_due(self) -> None:
+        if self._finish_due is not None and time.monotonic() >= self._finish_due[0]:
+            seed, self._finish_due = self._finish_due[1], None
+            self.finish_mission(seed)
+
     def on_state(self, msg: MissionState) -> None:
         phase, ended = int(msg.phase), (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED)
         if phase not in ended and self.mission_phase in ended:
+            if self._finish_due is not None:         # the last mission's rebuild first
+                seed, self._finish_due = self._finish_due[1], None
+                self.finish_mission(seed)
             # a new mission after the last one ended. Its WAITING state is latched and comes seconds before
             # its first image, so nothing of it is lost; the first mission's inputs are never reset (its
             # first state may be taken after its first images).
@@ -95,8 +122,8 @@ class TrainerNode(Node):
         if phase not in ended:
             self.assembler.mission_info.update(seed=int(msg.seed), scenario=str(msg.scenario))
         elif self.mission_phase is not None and self.mission_phase not in ended:
-            self.mission_phase = phase
-            self.finish_mission(int(msg.seed))
+            # the last goals and packets may still be on their way: rebuild a moment later
+            self._finish_due = (time.monotonic() + FINISH_GRACE_S, int(msg.seed))
         self.mission_phase = phase
 
     def finish_mission(self, seed: int) -> None:
