@@ -53,8 +53,9 @@ def test_killed_and_silent_agents_are_marked_failed_and_the_mission_goes_on(tmp_
     overrides = ['seed=5', 'n_agents=3', 'budget=6']
     # Steps are held open 0.5 s so the probe acts on its cue even on a loaded machine.
     probe = start_probe(ros_env, run_dir, 3, '--signal', 'uav1:1:KILL', '--signal', 'uav2:2:STOP')
-    mission = start_mission(run_dir, ros_env, overrides, '--goal-timeout', '1.5', '--round-timeout', '0.5',
-                            '--comms-wait-timeout', '1.0', '--min-step-period', '0.5')
+    # generous for the live agent on a loaded machine; the killed and stopped ones fail either way
+    mission = start_mission(run_dir, ros_env, overrides, '--goal-timeout', '4.0', '--round-timeout', '1.0',
+                            '--comms-wait-timeout', '2.0', '--min-step-period', '0.5')
     output, report = finish(mission, run_dir, probe)
     assert mission.returncode == 0, output
     assert [s['label'] for s in report['signalled']] == ['uav1', 'uav2'], report
