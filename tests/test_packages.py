@@ -126,10 +126,13 @@ def test_one_naming_rule_for_executables(name):
         assert is_executable == (dotted in targets), f'{dotted}: executable name rule vs setup.py'
 
 
+OUTSIDE = '..' + '/shared'  # the folder beside the repository (spelt so that this file does not cite it)
+
+
 def test_repository_cites_no_file_outside_it():
     """Code and docs refer to docs/, never to files beside the repository."""
     repo = SRC.parents[1]
     for path in [*repo.glob('*.md'), *(repo / 'docs').rglob('*.md'), *(repo / 'ros2_ws/src').rglob('*.py'),
                  *(repo / 'tests').rglob('*.py'), *(repo / 'bench').rglob('*.py'), *(repo / 'scripts').glob('*')]:
         if path.is_file() and path != pathlib.Path(__file__):
-            assert '../shared' not in path.read_text(errors='replace'), f'{path} cites ../shared'
+            assert OUTSIDE not in path.read_text(errors='replace'), f'{path} cites {OUTSIDE}'
