@@ -21,9 +21,10 @@ This and the `*_node.py` modules are the only places in the packages that import
 | CLOCK            | /clock                                                           |
 | TRANSITIONS      | /train/transitions (a whole team step arrives at once)            |
 | TF, TF_STATIC    | /tf and /tf_static, as tf2_ros broadcasters offer them            |
-| OBSERVER_SENSOR  | an observer's camera / pose subscriptions (the live trainer): best |
-|                  | effort like SENSOR, with a queue deep enough that a slow callback  |
-|                  | never drops a frame                                                |
+| matching(pubs)   | an observer's subscription to writers it did not choose (recorder, |
+|                  | live trainer's camera and pose): reliable only if every writer is, |
+|                  | so a reliable writer retransmits what a loaded observer lost, and  |
+|                  | any writer matches; deep queue (rosbag2's adaptive choice)         |
 """
 from __future__ import annotations
 
@@ -48,6 +49,15 @@ CLOCK = _reliable(10)
 TRANSITIONS = _reliable(1000)
 TF = _reliable(100)
 TF_STATIC = _reliable(1, latched=True)
-OBSERVER_SENSOR = QoSProfile(depth=1000, reliability=QoSReliabilityPolicy.BEST_EFFORT,
-                             durability=QoSDurabilityPolicy.VOLATILE, history=QoSHistoryPolicy.KEEP_LAST)
 OBSERVER_HISTORY = _reliable(1000, latched=True)
+
+
+def matching(publishers, depth: int = 1000) -> QoSProfile:
+    """The subscription QoS that receives from every one of `publishers` (`Node.get_publishers_info_by_topic`):
+    reliable only if all offer reliable, transient-local only if all do. A best-effort reader of a reliable
+    writer gets no retransmission, so an observer that must not lose a frame under load asks for what is offered."""
+    reliable = all(p.qos_profile.reliability == QoSReliabilityPolicy.RELIABLE for p in publishers)
+    latched = all(p.qos_profile.durability == QoSDurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=QoSReliabilityPolicy.RELIABLE if reliable else QoSReliabilityPolicy.BEST_EFFORT,
+                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL if latched else QoSDurabilityPolicy.VOLATILE)

@@ -296,9 +296,12 @@ class SimNode(SimNodeBase):
         self.state_pub.publish(msg)
 
     def _heartbeat(self):
-        """The current state again every second, so agents and relay can tell a slow step from a dead sim."""
+        """The current state again every second, so agents and relay can tell a slow step, or a slow start
+        (observers that take long to match on a loaded machine), from a dead sim."""
         if self.phase in (RUNNING, FINISHING):
             self.publish_state(MissionState.PHASE_RUNNING)
+        elif self.phase == WAITING:
+            self.publish_state(MissionState.PHASE_WAITING)
 
     # ---- callbacks ------------------------------------------------------------------------------
     def on_status(self, i: int, msg: AgentStatus):

@@ -30,9 +30,9 @@ import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
+from uav_ipp_agent import qos
 from uav_ipp_train.data.bag_io import (
     MISSION_TOPIC_PATTERN,
     BagError,
@@ -57,15 +57,6 @@ def offered_qos(endpoint) -> object:
     q = endpoint.qos_profile
     return make_qos(q.history.value, q.depth, q.reliability.value, q.durability.value, q.deadline.nanoseconds,
                     q.lifespan.nanoseconds, q.liveliness.value, q.liveliness_lease_duration.nanoseconds)
-
-
-def subscription_qos(publishers) -> QoSProfile:
-    """The QoS that receives from every publisher (rosbag2's adaptive choice)."""
-    reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
-    latched = all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SUBSCRIPTION_DEPTH,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
 class BagRecorder(Node):
@@ -137,8 +128,8 @@ class BagRecorder(Node):
                 self.get_logger().error(f'not recording {topic}: {exc}')
                 continue
             self._recorded[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self.record(topic, data), subscription_qos(publishers),
-                raw=True)
+                cls, topic, lambda data, topic=topic: self.record(topic, data),
+                qos.matching(publishers, SUBSCRIPTION_DEPTH), raw=True)
             self.get_logger().info(f'recording {topic} [{msgtype}]')
 
     def _check_hash(self, publishers, msgtype: str) -> None:

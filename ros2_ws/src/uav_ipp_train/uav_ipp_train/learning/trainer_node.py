@@ -19,6 +19,8 @@
 
 The sim starts a mission only once `extra_subscribers` observers subscribe to every UAV's camera,
 goal_pose and comms/out (`mission --observers 1`); the trainer subscribes to comms/out for that reason only.
+Its camera and pose readers take the QoS the sim's writers offer (`qos.matching`): reliable from the
+lock-step sim, so no frame is lost to a busy trainer; best effort from the drivers-mode sim, as from a camera.
 """
 from __future__ import annotations
 
@@ -74,17 +76,15 @@ class TrainerNode(Node):
             # updates or a busy machine must not make the subscriptions drop any. The sim waits for this
             # node's readers (mission --observers), but the agents' goal_pose and the relay's comms/in writers
             # may match them later: those keep history (qos.COMMAND_OUT / COMMS_OUT) that these readers get
-            for kind, msg_type, profile in (('camera/image_raw', Image, qos.OBSERVER_SENSOR),
-                                            ('pose', PoseStamped, qos.OBSERVER_SENSOR),
-                                            ('goal_pose', PoseStamped, qos.OBSERVER_HISTORY),
-                                            ('comms/in', CommsPacket, qos.OBSERVER_HISTORY)):
+            for kind, msg_type in (('goal_pose', PoseStamped), ('comms/in', CommsPacket)):
                 topic = f'/uav{i}/{kind}'
                 self.create_subscription(msg_type, topic, lambda msg, topic=topic: self.inputs.add(topic, msg),
-                                         profile)
+                                         qos.OBSERVER_HISTORY)
         self.create_subscription(MissionState, '/mission/state', self.on_state, qos.STATUS_WATCH)
-        # The sim starts once it counts this node as an observer of every UAV's comms/out. Those readers are
-        # created only when this node sees every agent's goal_pose writer and the relay's comms/in writers, so
-        # that the mission cannot start before the writers whose data the rebuild needs are matched.
+        # The sim starts once it counts this node as an observer of every UAV's camera and comms/out. Those
+        # readers are created only when this node sees the sim's camera and pose writers (whose QoS they
+        # match: a reliable writer then resends a frame a loaded trainer lost), every agent's goal_pose
+        # writer and the relay's comms/in writers, so the mission cannot start before they are all matched.
         self._observing = False
         self.create_timer(0.2, self._announce)
         self._finish_due: tuple[float, int] | None = None   # (monotonic time, seed) of a pending rebuild
@@ -97,9 +97,13 @@ class TrainerNode(Node):
         if self._observing:
             return
         n = self.config.n_agents
-        if all(self.count_publishers(f'/uav{i}/goal_pose') >= 1 and self.count_publishers(f'/uav{i}/comms/in') >= 1
-               for i in range(n)):
+        needed = [f'/uav{i}/{kind}' for i in range(n) for kind in ('camera/image_raw', 'pose', 'goal_pose', 'comms/in')]
+        if all(self.count_publishers(topic) >= 1 for topic in needed):
             for i in range(n):
+                for kind, msg_type in (('camera/image_raw', Image), ('pose', PoseStamped)):
+                    topic = f'/uav{i}/{kind}'
+                    self.create_subscription(msg_type, topic, lambda msg, topic=topic: self.inputs.add(topic, msg),
+                                             qos.matching(self.get_publishers_info_by_topic(topic)))
                 self.create_subscription(CommsPacket, f'/uav{i}/comms/out', lambda msg: None, qos.COMMS)
             self._observing = True
             self.get_logger().info('every agent and the relay are matched: observing')
