@@ -2,7 +2,7 @@
 
 A team step is what training does per step of E missions: random masked actions, `step` (moves,
 measurements, belief updates of every agent map and the global map, reward), the actor observations
-(E, N, 7, 11, 11) and the critic state (E, 5, 11, 11). Missions run the mission YAML's defaults
+(E, N, 13, 11, 11) and the critic state (E, 5, 11, 11). Missions run the mission YAML's defaults
 (4 UAVs, 493 x 493 maps, budget 14). Every configuration runs with 1 and with 2 numba threads in the
 same process (`numba.set_num_threads`), in alternating episodes on the same missions, so the two
 columns see the same machine load. The machine is shared: each figure is the fastest of its episodes

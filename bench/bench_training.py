@@ -107,24 +107,27 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
     policies = {}
     for kind, path in encoder_paths.items():
         encoder = None if path is None else load_encoder(path)
-        policies[kind] = ActorPolicy(ActorNetwork(ActorInputSpec.for_encoder(encoder), ActorArchitecture()).eval(),
-                                     encoder)
+        spec = ActorInputSpec.for_encoder(encoder, lookahead=True)   # the shipped kind of actor
+        policies[kind] = ActorPolicy(ActorNetwork(spec, ActorArchitecture()).eval(), encoder)
+    mask = missions.action_masks()[0, agent:agent + 1]
+    m = int(missions.agent_maps[0, agent])
+
+    def lookahead_of_one_uav():
+        return missions.lookahead.normalized(missions.stack.logodds, [m], missions.nodes[0, agent:agent + 1], mask)
 
     def planes_of_one_uav():
-        m = int(missions.agent_maps[0, agent])
         return actor_planes(missions.grid, [agent], n, missions.remaining[0, agent:agent + 1], config.budget,
                             missions.nodes[0, agent:agent + 1], missions.nodes[0][None], missions.links[0, agent][None],
                             missions.stack.pooled_mean(m)[None], missions.bounds[0, agent:agent + 1],
-                            missions.bounds[0][None])
-
-    mask = missions.action_masks()[0, agent:agent + 1]
+                            missions.bounds[0][None], lookahead_of_one_uav())
 
     def decide(policy):
         planes = planes_of_one_uav()
         features = policy.encode_maps(missions.map_channels(0, agent)[None]) if policy.uses_map_channels else None
         return policy.act(planes, mask, features)
 
-    parts = {'planes': planes_of_one_uav, 'map_channels': lambda: missions.map_channels(0, agent)}
+    parts = {'planes': planes_of_one_uav, 'lookahead': lookahead_of_one_uav,
+             'map_channels': lambda: missions.map_channels(0, agent)}
     functions = {f'decision_{kind}': (lambda p=p: decide(p)) for kind, p in policies.items()}
     functions.update(parts)
     samples = {name: [] for name in functions}
@@ -159,7 +162,8 @@ def main(argv=None) -> int:
     for kind in ENCODERS:
         figures['encoders'][kind]['decision_ms'] = latency[f'decision_{kind}']
         figures['encoders'][kind]['meets_5ms_decision_target'] = latency[f'decision_{kind}']['median_ms'] <= 5.0
-    figures['decision_parts_ms'] = {'actor_planes': latency['planes'], 'map_channels': latency['map_channels']}
+    figures['decision_parts_ms'] = {'actor_planes': latency['planes'], 'lookahead_gains': latency['lookahead'],
+                                    'map_channels': latency['map_channels']}
     base = figures['encoders']['none']
     for kind in ENCODERS:
         entry = figures['encoders'][kind]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from ament_index_python.packages import get_package_prefix
 
+from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_train.data.episode_dataset import (
     EpisodeAssembler,
     EpisodeDataset,
@@ -23,6 +24,8 @@ from uav_ipp_train.data.episode_dataset import (
     read_episode,
     write_episode,
 )
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 HELPERS = pathlib.Path(__file__).parent / 'ros_processes'
 BIN = pathlib.Path(get_package_prefix('uav_ipp_train')) / 'lib' / 'uav_ipp_train'
@@ -106,7 +109,7 @@ def test_collector_writes_episodes_atomically_and_the_reader_returns_them(tmp_pa
 
     from uav_ipp_train.learning.coma import EpisodeBatch
     batch = EpisodeBatch(**episode_batch_arrays(episodes))
-    assert batch.planes.shape == (2, 5, 4, 7, 11, 11) and batch.states.shape == (2, 5, 5, 11, 11)
+    assert batch.planes.shape == (2, 5, 4, P, 11, 11) and batch.states.shape == (2, 5, 5, 11, 11)
     assert batch.n_samples == 2 * 5 * 4
 
 

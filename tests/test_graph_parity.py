@@ -54,12 +54,16 @@ def run_in_process(config, planner, policy_path=''):
 
 @pytest.fixture
 def untrained_policy(tmp_path):
-    """A real actor artifact with seeded random weights (planner:=coma through the real loading path)."""
+    """A real actor artifact with seeded random weights (planner:=coma through the real loading path); a
+    lookahead actor, like the shipped one, whose decisions the move gains sway (so they must match too)."""
     import torch
 
     from uav_ipp_agent.actor import ActorInputSpec, ActorNetwork, save_policy
     torch.manual_seed(0)
-    return str(save_policy(tmp_path / 'policy.pt', ActorNetwork(ActorInputSpec())))
+    network = ActorNetwork(ActorInputSpec(lookahead=True))
+    with torch.no_grad():
+        network.lookahead_scale.fill_(2.0)
+    return str(save_policy(tmp_path / 'policy.pt', network))
 
 
 # The actor runs with fewer UAVs and steps: every agent process imports torch.

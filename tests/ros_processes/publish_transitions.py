@@ -17,9 +17,12 @@ import rclpy
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from uav_ipp_msgs.msg import MissionState, Transition
 
+from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.team_policies import make_team_policy
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 BUDGET = 5
 
@@ -68,12 +71,12 @@ def main() -> int:
                                for name, values in arrays.items()})
 
     good = episodes[0][0]
-    nan_state = transition(0, 1, np.zeros(4), np.ones((4, 6)), np.full((4, 6), 1 / 6), np.zeros((4, 7, 11, 11)),
+    nan_state = transition(0, 1, np.zeros(4), np.ones((4, 6)), np.full((4, 6), 1 / 6), np.zeros((4, P, 11, 11)),
                            np.full((5, 11, 11), np.nan), 0.5, np.zeros(4), False)
     wrong_count = transition(0, 2, np.zeros(3), np.ones((4, 6)), np.full((4, 6), 1 / 6),
-                             np.zeros((4, 7, 11, 11)), np.zeros((5, 11, 11)), 0.5, np.zeros(4), False)
+                             np.zeros((4, P, 11, 11)), np.zeros((5, 11, 11)), 0.5, np.zeros(4), False)
     wrong_count.n_agents = 4  # 3 actions for 4 agents
-    masked = transition(0, 2, np.zeros(4), np.zeros((4, 6)), np.full((4, 6), 1 / 6), np.zeros((4, 7, 11, 11)),
+    masked = transition(0, 2, np.zeros(4), np.zeros((4, 6)), np.full((4, 6), 1 / 6), np.zeros((4, P, 11, 11)),
                         np.zeros((5, 11, 11)), 0.5, np.zeros(4), False)
     sequence = [good[0], nan_state, good[1], good[1], wrong_count, masked, *good[2:], *episodes[1][0], *episodes[2][0]]
 

@@ -96,3 +96,52 @@ def test_make_planner_names():
         assert make_planner(name, CONFIG, np.random.default_rng(0)).name == name
     with pytest.raises(ValueError, match='unknown planner'):
         make_planner('teleport', CONFIG)
+
+
+# ---- lookahead gains: one kernel for greedy and the actor's lookahead planes ---------------------------------
+def _direct_gains(config, logodds, node, mask, weighted):
+    """The expected gain of each move by a plain numpy sum over the footprint (the reference)."""
+    from uav_ipp_agent.belief import logodds_tables, table_grid
+    from uav_ipp_agent.camera import CameraModel
+    from uav_ipp_agent.lattice import ACTION_DELTAS
+
+    clip = float(np.float32(config.belief.logodds_clip))
+    tables = logodds_tables(clip)
+    index = ((logodds + tables.offset) * tables.inv_step + np.float32(0.5)).astype(np.int32)
+    camera, lattice = CameraModel(config), Lattice.from_config(config)
+    out = np.full(6, -np.inf)
+    for a, delta in enumerate(ACTION_DELTAS):
+        if mask[a]:
+            dest = np.asarray(node) + delta
+            r0, r1, c0, c1 = camera.footprints(lattice.position(dest[None])).bounds[0]
+            table = expected_gain_table(table_grid(clip), config.camera.accuracy[dest[2]], clip, weighted)
+            out[a] = table[index[r0:r1, c0:c1]].astype(np.float64).sum()
+    return out
+
+
+@pytest.mark.parametrize('objective', ['entropy', 'weighted_entropy'])
+def test_lookahead_gains_are_the_footprint_sums_greedy_maximizes(objective):
+    from uav_ipp_agent.planners import LookaheadGains
+
+    rng = np.random.default_rng(3)
+    clip = CONFIG.belief.logodds_clip
+    maps = rng.uniform(-clip, clip, (3, CONFIG.grid_size, CONFIG.grid_size)).astype(np.float32)
+    nodes = np.array([[0, 0, 0], [5, 5, 1], [10, 3, 2]])
+    masks = team_action_masks(LATTICE, nodes)
+    gains = LookaheadGains(CONFIG, objective)
+    batch = gains(maps, [2, 0, 1], nodes, masks)
+    planner = GreedyInformationPlanner(CONFIG, objective=objective)
+    for k, (m, node) in enumerate(zip([2, 0, 1], nodes)):
+        direct = _direct_gains(CONFIG, maps[m], node, masks[k], objective == 'weighted_entropy')
+        np.testing.assert_allclose(np.where(masks[k], batch[k], -np.inf), direct, rtol=1e-9)
+        view = AgentView(k, tuple(node), maps[m], masks[k], 5)
+        np.testing.assert_array_equal(planner.action_gains(view), np.where(masks[k], batch[k], -np.inf))
+    normalized = gains.normalized(maps, [2, 0, 1], nodes, masks)
+    assert normalized.dtype == np.float32 and (normalized >= 0).all() and (normalized <= 1).all()
+    assert (normalized[~masks] == 0).all()
+
+
+def test_weighted_greedy_is_a_named_planner_on_the_weighted_objective():
+    planner = make_planner('greedy_weighted', CONFIG)
+    assert planner.name == 'greedy_weighted' and planner.gains.objective == 'weighted_entropy'
+    assert make_planner('greedy', CONFIG).gains.objective == 'entropy'

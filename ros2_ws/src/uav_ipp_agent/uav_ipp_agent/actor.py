@@ -2,15 +2,20 @@
 
 Inputs of one UAV's decision (paper section 3.4.1):
 
-* the actor planes ``(7, Bh, Bw)`` of `features.actor_planes` (agent id, budget, (a) positions,
-  (b)-(e) map planes pooled on the planning grid), and
+* the actor planes ``(13, Bh, Bw)`` of `features.actor_planes` (agent id, budget, (a) positions,
+  (b)-(e) map planes pooled on the planning grid, and the 6 lookahead planes), and
 * optionally the features of a learned ADR encoder (`encoders.MapEncoder`) computed from the
   full-resolution `features.map_channels`; they replace the pooled map planes 3-6 (``MAP_PLANES``).
 
 How the two are combined (`ActorInputSpec`): with the ``none`` encoder the 7 planes go to the conv
 trunk as they are. An encoder whose output is spatial on the planning grid (PCA: ``(4, 11, 11)``)
 replaces planes 3-6 channel-wise; a vector encoder (AE / UAE: ``(64,)``) leaves planes 0-2 to the conv
-trunk and joins the flattened conv features before the MLP head.
+trunk and joins the flattened conv features before the MLP head. A ``lookahead`` policy also reads the
+6 lookahead planes (the expected gain of each move, what greedy maximizes) as a vector: the gains and
+the gains over their maximum join the head's input, and the relative gains, times one learned scale
+(`ActorArchitecture.lookahead_init_scale` at initialization), are added to the logits: at 20 an untrained
+actor already flies about as well as greedy_weighted, and learning starts from there. Policies without it (trained before the planes existed,
+e.g. the format's first shipped policy) ignore planes 7-12.
 
 Policy (`bounded_policy`): masked softmax over the allowed actions, mixed with a uniform distribution
 over them, ``(1 - eps) softmax + eps / |A_valid|``; in flight ``eps = 0`` and the UAV takes the most
@@ -39,12 +44,14 @@ from torch.nn import functional as F
 
 from .atomic_files import atomic_write
 from .encoders import MapEncoder, library_versions, load_encoder
-from .features import ACTOR_PLANES, MAP_PLANES
+from .features import ACTOR_PLANES, LOOKAHEAD_PLANES, MAP_PLANES
 from .lattice import N_ACTIONS
 
 POLICY_FORMAT = 'uav_ipp_actor'
 POLICY_FORMAT_VERSION = 1
 KEPT_PLANES = MAP_PLANES.start  # planes 0..2 (id, budget, positions) stay when an encoder replaces 3-6
+BASE_PLANES = LOOKAHEAD_PLANES.start  # planes 0..6: the paper's actor planes, what the conv trunk sees
+N_LOOKAHEAD = LOOKAHEAD_PLANES.stop - LOOKAHEAD_PLANES.start
 
 
 class PolicyArtifactError(ValueError):
@@ -66,6 +73,7 @@ class ActorArchitecture:
     kernel_size: int = 3
     hidden: tuple[int, ...] = (128,)
     egocentric: bool = True
+    lookahead_init_scale: float = 0.0   # initial weight of the relative move gains in the logits (lookahead only)
 
     def __post_init__(self):
         if len(self.conv_channels) != len(self.conv_strides):
@@ -87,6 +95,7 @@ class ActorInputSpec:
     encoder_output_shape: tuple[int, ...] = ()   # () for 'none': the pooled planes are used as they are
     grid_shape: tuple[int, int] = (11, 11)
     n_actions: int = N_ACTIONS
+    lookahead: bool = False                      # reads the lookahead planes 7-12 (module doc)
 
     @property
     def spatial_encoder(self) -> bool:
@@ -96,7 +105,7 @@ class ActorInputSpec:
     @property
     def spatial_channels(self) -> int:
         if self.encoder_kind == 'none':
-            return len(ACTOR_PLANES)
+            return BASE_PLANES
         if self.spatial_encoder:
             return KEPT_PLANES + self.encoder_output_shape[0]
         return KEPT_PLANES
@@ -108,15 +117,16 @@ class ActorInputSpec:
         return int(np.prod(self.encoder_output_shape))
 
     @classmethod
-    def for_encoder(cls, encoder: MapEncoder | None, grid_shape=(11, 11)) -> 'ActorInputSpec':
+    def for_encoder(cls, encoder: MapEncoder | None, grid_shape=(11, 11), lookahead: bool = False) -> 'ActorInputSpec':
         if encoder is None or encoder.kind == 'none':
-            return cls('none', (), tuple(grid_shape))
-        return cls(encoder.kind, tuple(encoder.output_shape), tuple(grid_shape))
+            return cls('none', (), tuple(grid_shape), lookahead=lookahead)
+        return cls(encoder.kind, tuple(encoder.output_shape), tuple(grid_shape), lookahead=lookahead)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> 'ActorInputSpec':
+        # artifacts written before the lookahead planes have no 'lookahead' entry: they do not read them
         return cls(data['encoder_kind'], tuple(data['encoder_output_shape']), tuple(data['grid_shape']),
-                   int(data['n_actions']))
+                   int(data['n_actions']), bool(data.get('lookahead', False)))
 
 
 def _conv_out(size: int, kernel: int, stride: int) -> int:
@@ -153,7 +163,8 @@ def with_egocentric_maps(planes: torch.Tensor, world_maps: torch.Tensor) -> torc
 
 
 class ActorNetwork(nn.Module):
-    """Logits ``(B, n_actions)`` from conv inputs ``(B, C, Bh, Bw)`` and an optional vector ``(B, V)``."""
+    """Logits ``(B, n_actions)`` from conv inputs ``(B, C, Bh, Bw)``, an optional vector ``(B, V)`` and,
+    for a lookahead policy, the move gains ``(B, 6)`` (module doc)."""
 
     def __init__(self, spec: ActorInputSpec, architecture: ActorArchitecture = ActorArchitecture()):
         super().__init__()
@@ -167,30 +178,40 @@ class ActorNetwork(nn.Module):
             c_in = c_out
             h, w = _conv_out(h, architecture.kernel_size, stride), _conv_out(w, architecture.kernel_size, stride)
         self.trunk = nn.Sequential(*layers, nn.Flatten())
-        head, width = [], c_in * h * w + spec.vector_dim
+        head, width = [], c_in * h * w + spec.vector_dim + 2 * N_LOOKAHEAD * spec.lookahead
         for hidden in architecture.hidden:
             head += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
         head.append(nn.Linear(width, spec.n_actions))
         self.head = nn.Sequential(*head)
+        if spec.lookahead:
+            self.lookahead_scale = nn.Parameter(torch.tensor(float(architecture.lookahead_init_scale)))
 
-    def forward(self, spatial: torch.Tensor, vector: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, spatial: torch.Tensor, vector: torch.Tensor | None = None,
+                lookahead: torch.Tensor | None = None) -> torch.Tensor:
         if self.egocentric:
             spatial = with_egocentric_maps(spatial, spatial[:, MAP_PLANES])
         x = self.trunk(spatial)
         if vector is not None:
             x = torch.cat([x, vector.flatten(1)], dim=1)
-        return self.head(x)
+        if not self.spec.lookahead:
+            return self.head(x)
+        if lookahead is None:
+            raise ValueError('this policy reads the lookahead planes: pass the move gains')
+        relative = lookahead / lookahead.amax(dim=1, keepdim=True).clamp_min(1e-6)
+        return self.head(torch.cat([x, lookahead, relative], dim=1)) + self.lookahead_scale * relative
 
 
-def actor_inputs(spec: ActorInputSpec, planes, map_features=None) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(spatial, vector) network inputs from actor planes ``(B, 7, Bh, Bw)`` and encoder features ``(B, ...)``."""
+def actor_inputs(spec: ActorInputSpec, planes, map_features=None) -> tuple:
+    """(spatial, vector, lookahead) network inputs from actor planes ``(B, 13, Bh, Bw)`` and encoder features
+    ``(B, ...)``; vector and lookahead are None where the policy does not read them."""
     planes = torch.as_tensor(planes, dtype=torch.float32)
     if planes.dim() != 4 or planes.shape[1] != len(ACTOR_PLANES) or tuple(planes.shape[2:]) != spec.grid_shape:
         raise ValueError(f'actor planes must be (B, {len(ACTOR_PLANES)}, {spec.grid_shape[0]}, {spec.grid_shape[1]}),'
                          f' got {tuple(planes.shape)}')
+    lookahead = planes[:, LOOKAHEAD_PLANES, 0, 0] if spec.lookahead else None
     if spec.encoder_kind == 'none':
-        return planes, None
+        return planes[:, :BASE_PLANES], None, lookahead
     if map_features is None:
         raise ValueError(f'this policy uses the {spec.encoder_kind!r} encoder: pass its map features')
     features = torch.as_tensor(map_features, dtype=torch.float32)
@@ -198,8 +219,8 @@ def actor_inputs(spec: ActorInputSpec, planes, map_features=None) -> tuple[torch
         raise ValueError(f'map features must be (B={planes.shape[0]}, {", ".join(map(str, spec.encoder_output_shape))})'
                          f', got {tuple(features.shape)}')
     if spec.spatial_encoder:
-        return torch.cat([planes[:, :KEPT_PLANES], features], dim=1), None
-    return planes[:, :KEPT_PLANES], features.flatten(1)
+        return torch.cat([planes[:, :KEPT_PLANES], features], dim=1), None, lookahead
+    return planes[:, :KEPT_PLANES], features.flatten(1), lookahead
 
 
 # ---- the bounded masked policy -------------------------------------------------------------------

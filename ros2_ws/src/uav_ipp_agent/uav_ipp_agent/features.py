@@ -16,8 +16,14 @@ Actor planes, per UAV (ACTOR_PLANES):
   5 (d) weighted entropy of the latest measurement: (c) restricted to the UAV's footprint
     (block mean times the share of the block the footprint covers);
   6 (e) footprint map: share of each block under the fields of view of the UAV and of the teammates
-    it heard this step (overlaps counted once per UAV, clipped to 1).
+    it heard this step (overlaps counted once per UAV, clipped to 1);
+  7-12 lookahead, constant planes, one per move (E, S, W, N, up, down): the expected class-weighted
+    entropy reduction of the footprint that move leads to, from the UAV's own full-resolution belief,
+    over the largest gain a footprint can have (`planners.LookaheadGains.normalized`, the kernel the
+    greedy planners use); 0 where the move is not allowed. Not in the paper: what greedy knows, so a
+    learned policy can at least match it (docs/experiments/lookahead.md).
 Planes 3-6 are what an ADR encoder replaces (`map_channels` gives their full-resolution versions).
+Policies trained before the lookahead planes existed read planes 0-6 only (`actor.ActorInputSpec`).
 
 Critic planes, per mission (CRITIC_PLANES): remaining budget; (f) global position map (absolute
 grid, (level + 1) / n_levels at each UAV); (g) block mean P(target) and (h) weighted entropy of the
@@ -32,8 +38,10 @@ from .belief import STAT_PROBABILITY, STAT_WEIGHTED_ENTROPY, block_index
 from .mission import MissionConfig
 
 ACTOR_PLANES = ('agent_id', 'budget', 'position', 'map_probability', 'map_weighted_entropy',
-                'measurement_weighted_entropy', 'footprints')
+                'measurement_weighted_entropy', 'footprints', 'lookahead_E', 'lookahead_S', 'lookahead_W',
+                'lookahead_N', 'lookahead_up', 'lookahead_down')
 MAP_PLANES = slice(3, 7)  # the planes an ADR encoder computes from full-resolution map channels
+LOOKAHEAD_PLANES = slice(7, 13)
 MAP_CHANNELS = ('probability', 'weighted_entropy', 'measurement_weighted_entropy', 'footprints')
 CRITIC_PLANES = ('budget', 'positions', 'global_probability', 'global_weighted_entropy', 'all_footprints')
 
@@ -77,13 +85,14 @@ def level_value(nodes, n_levels: int) -> np.ndarray:
 
 
 def actor_planes(grid: PlanningGrid, agent_ids, n_agents: int, remaining, budget: int, nodes,
-                 team_nodes, team_known, pooled_means, own_bounds, team_bounds) -> np.ndarray:
-    """(A, 7, Bh, Bw) float32 actor planes for A deciding UAVs.
+                 team_nodes, team_known, pooled_means, own_bounds, team_bounds, lookahead) -> np.ndarray:
+    """(A, 13, Bh, Bw) float32 actor planes for A deciding UAVs.
 
     agent_ids, remaining: (A,); nodes: (A, 3) own lattice nodes; team_nodes: (A, N, 3) and
     team_known: (A, N) bool, the teammates each UAV heard this step (its own row False or ignored);
     pooled_means: (A, 3, Bh, Bw) block means of each UAV's belief (`BeliefStack.pooled_mean`);
-    own_bounds: (A, 4) its current footprint; team_bounds: (A, N, 4) the teammates' footprints.
+    own_bounds: (A, 4) its current footprint; team_bounds: (A, N, 4) the teammates' footprints;
+    lookahead: (A, 6) normalized expected gain of each move (`planners.LookaheadGains.normalized`).
     """
     agent_ids = np.asarray(agent_ids)
     nodes = np.asarray(nodes, dtype=np.int64)
@@ -104,6 +113,7 @@ def actor_planes(grid: PlanningGrid, agent_ids, n_agents: int, remaining, budget
     planes[:, 6] = _footprint_plane(grid.row_edges, grid.col_edges, grid.block_cells, own_cover,
                                     np.ascontiguousarray(team_bounds, dtype=np.int64).reshape(n, -1, 4),
                                     known)
+    planes[:, LOOKAHEAD_PLANES] = np.asarray(lookahead, dtype=np.float32)[:, :, None, None]
     return planes
 
 

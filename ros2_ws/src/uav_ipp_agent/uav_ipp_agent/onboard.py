@@ -42,11 +42,11 @@ import numpy as np
 
 from .belief import STAT_PROBABILITY, TOTAL_ENTROPY, BeliefMap, quantize_increments
 from .camera import CameraModel
-from .features import PlanningGrid, actor_planes, map_channels
+from .features import ACTOR_PLANES, PlanningGrid, actor_planes, map_channels
 from .lattice import ACTION_DELTAS, Lattice, action_mask, apply_action
 from .mission import MissionConfig
 from .packets import RELAY_SENDER_ID, TeamPacket, encode_patch, fuse_patches, patch_problem
-from .planners import AgentView, make_planner
+from .planners import AgentView, LookaheadGains, make_planner
 from .rejections import (
     COUNTERS,
     DUPLICATE_PACKETS,
@@ -57,7 +57,7 @@ from .rejections import (
     Rejected,
 )
 
-PLANNER_NAMES = ('greedy', 'lawnmower', 'random', 'coma')
+PLANNER_NAMES = ('greedy', 'greedy_weighted', 'lawnmower', 'random', 'coma')
 _PLANNER_STREAM = 0x706C616E    # 'plan': spawn_key of the random planner's stream
 
 
@@ -180,6 +180,7 @@ class OnboardAgent:
         self.camera = CameraModel(config)
         self.grid = PlanningGrid(config)
         self.belief = BeliefMap(config, pool_shape=self.grid.shape)
+        self.lookahead = LookaheadGains(config)
         self.lattice_tolerance = lattice_tolerance
         self.max_patches = max_patches
         self.future_steps = future_steps
@@ -390,7 +391,8 @@ class OnboardAgent:
             team_bounds[0, sender] = self.camera.footprints(self.lattice.position(node)).bounds[0]
         planes = actor_planes(self.grid, np.array([self.agent_id]), n, np.array([self.remaining]),
                               self.config.budget, self.node[None], team_nodes, team_known,
-                              self.belief.stack.pooled_mean(0)[None], self.own_bounds[None], team_bounds)[0]
+                              self.belief.stack.pooled_mean(0)[None], self.own_bounds[None], team_bounds,
+                              self.lookahead.normalized(self.belief.stack.logodds, [0], self.node[None], mask[None]))[0]
         stack, own, bounds, known = self.belief.stack, self.own_bounds, team_bounds[0], team_known[0]
         return AgentObservation(planes, mask.copy(), lambda: map_channels(stack, 0, own, bounds, known))
 
@@ -448,7 +450,7 @@ class OnboardAgent:
     def record(self) -> dict:
         """Arrays describing this UAV's mission so far (what the node writes at the end)."""
         n_dec = len(self.decisions)
-        planes_shape = (0, 7, *self.grid.shape)
+        planes_shape = (0, len(ACTOR_PLANES), *self.grid.shape)
         return {
             'uav_id': np.int64(self.agent_id), 'steps': np.int64(self.step),
             'logodds': self.belief.logodds.copy(),

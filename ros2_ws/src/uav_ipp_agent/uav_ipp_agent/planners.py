@@ -8,8 +8,11 @@ can drive a whole team in process, or one UAV on board; call `reset()` between m
   per UAV, each band swept in lanes along y at a fixed altitude level, lanes one footprint apart.
 * `RandomPlanner`: uniform over the masked actions, seeded.
 * `GreedyInformationPlanner`: the action whose next footprint has the largest expected entropy
-  reduction (or weighted-entropy reduction), not counting cells under the footprints teammates have
-  announced for this step (`view.teammate_next_nodes`, e.g. when deciding in agent order).
+  reduction (`greedy`) or class-weighted entropy reduction (`greedy_weighted`, the quantity the team
+  reward of paper Eq. 1 counts), not counting cells under the footprints teammates have announced for
+  this step (`view.teammate_next_nodes`, e.g. when deciding in agent order).
+* `LookaheadGains`: the same expected gains for many UAVs at once, from the same kernel; the actor's
+  lookahead planes (`features.ACTOR_PLANES`) hold them, so a learned policy reads what greedy knows.
 
 Every planner returns a masked-valid action when one exists; with an all-False mask it returns 0
 and the env's `resolve_moves` holds the UAV.
@@ -178,6 +181,75 @@ def expected_gain_table(logodds_grid: np.ndarray, accuracy: float, clip: float,
     return (utility(logodds_grid) - after).astype(np.float32)
 
 
+class LookaheadGains:
+    """Expected (weighted-)entropy reduction of the footprint each of the 6 moves leads to, per UAV.
+
+    One gain table per altitude level (`expected_gain_table` for that level's pixel accuracy) and the
+    footprint of every lattice node; `__call__` evaluates many UAVs in one kernel call, `single`
+    one UAV with rectangles to skip (teammates' announced footprints). `reference` bounds the gain of
+    any footprint (every cell at its level's largest per-cell gain), so `normalized` gains lie in [0, 1]."""
+
+    def __init__(self, config: MissionConfig, objective: str = 'weighted_entropy'):
+        if objective not in ('entropy', 'weighted_entropy'):
+            raise ValueError(f"objective must be 'entropy' or 'weighted_entropy', got {objective!r}")
+        self.objective = objective
+        self.lattice = Lattice.from_config(config)
+        camera = CameraModel(config)
+        nodes = self.lattice.all_nodes()
+        self.footprint_bounds = camera.footprints(self.lattice.position(nodes)).bounds.astype(np.int64)
+        nx, ny, nz = self.lattice.shape
+        self._bounds_at = np.zeros((nx, ny, nz, 4), dtype=np.int64)   # by node (ix, iy, iz)
+        self._bounds_at[nodes[:, 0], nodes[:, 1], nodes[:, 2]] = self.footprint_bounds
+        clip = float(np.float32(config.belief.logodds_clip))
+        tables = logodds_tables(clip)
+        self._offset, self._inv_step = tables.offset, tables.inv_step
+        grid = table_grid(clip)  # the belief kernels' grid: a cell's gain uses the same index
+        self._gain = np.stack([expected_gain_table(grid, a, clip, objective == 'weighted_entropy')
+                               for a in config.camera.accuracy])
+        cells = ((self.footprint_bounds[:, 1] - self.footprint_bounds[:, 0])
+                 * (self.footprint_bounds[:, 3] - self.footprint_bounds[:, 2]))
+        self.reference = float(np.max(cells * self._gain.max(axis=1)[nodes[:, 2]]))
+
+    def single(self, logodds: np.ndarray, node, mask: np.ndarray, excluded_nodes=()) -> np.ndarray:
+        """(6,) gains of one UAV (-inf where masked), skipping the footprints of `excluded_nodes`."""
+        claimed = [self.footprint_bounds[self.lattice.node_index(np.asarray(n))] for n in excluded_nodes]
+        excluded = np.asarray(claimed, dtype=np.int64).reshape(-1, 4)
+        gains = np.full(len(ACTION_DELTAS), -np.inf)
+        _action_gains(np.ascontiguousarray(logodds, dtype=np.float32)[None], np.zeros(1, np.int64),
+                      np.asarray(node, dtype=np.int64)[None], np.asarray(mask, dtype=np.bool_)[None],
+                      self._bounds_at, self._gain, self._offset, self._inv_step, excluded, gains[None])
+        return gains
+
+    def __call__(self, logodds_stack: np.ndarray, maps, nodes, masks) -> np.ndarray:
+        """(A, 6) float64 gains of A UAVs, 0 where masked: UAV a at `nodes[a]` (lattice) with its belief
+        `logodds_stack[maps[a]]` and allowed moves `masks[a]`."""
+        n = len(maps)
+        out = np.zeros((n, len(ACTION_DELTAS)), dtype=np.float64)
+        _action_gains(logodds_stack, np.asarray(maps, dtype=np.int64), np.asarray(nodes, dtype=np.int64),
+                      np.asarray(masks, dtype=np.bool_), self._bounds_at, self._gain, self._offset, self._inv_step,
+                      np.zeros((0, 4), np.int64), out)
+        return out
+
+    def normalized(self, logodds_stack: np.ndarray, maps, nodes, masks) -> np.ndarray:
+        """(A, 6) float32 gains / `reference`: in [0, 1], 0 where masked (the actor's lookahead planes)."""
+        return (self(logodds_stack, maps, nodes, masks) / self.reference).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _action_gains(logodds_stack, maps, nodes, masks, bounds_at, gain, offset, inv_step, excluded, out):
+    """out[a, k] = gain of the footprint move k leads UAV a to (left as is where masked); UAVs on threads."""
+    for a in numba.prange(maps.shape[0]):
+        logodds = logodds_stack[maps[a]]
+        for k in range(ACTION_DELTAS.shape[0]):
+            if not masks[a, k]:
+                continue
+            x = nodes[a, 0] + ACTION_DELTAS[k, 0]
+            y = nodes[a, 1] + ACTION_DELTAS[k, 1]
+            z = nodes[a, 2] + ACTION_DELTAS[k, 2]
+            out[a, k] = _footprint_gain(logodds, gain[z], offset, inv_step, bounds_at[x, y, z, 0],
+                                        bounds_at[x, y, z, 1], bounds_at[x, y, z, 2], bounds_at[x, y, z, 3], excluded)
+
+
 class GreedyInformationPlanner:
     """One-step greedy on expected (weighted-)entropy reduction of the next footprint."""
 
@@ -185,49 +257,35 @@ class GreedyInformationPlanner:
 
     def __init__(self, config: MissionConfig, rng: np.random.Generator | None = None,
                  objective: str = 'entropy'):
-        if objective not in ('entropy', 'weighted_entropy'):
-            raise ValueError(f"objective must be 'entropy' or 'weighted_entropy', got {objective!r}")
-        self.lattice = Lattice.from_config(config)
-        camera = CameraModel(config)
-        self.footprint_bounds = camera.footprints(
-            self.lattice.position(self.lattice.all_nodes())).bounds.astype(np.int64)
-        clip = float(np.float32(config.belief.logodds_clip))
-        tables = logodds_tables(clip)
-        self._offset, self._inv_step = tables.offset, tables.inv_step
-        grid = table_grid(clip)  # the belief kernels' grid: a cell's gain uses the same index
-        self._gain = np.stack([expected_gain_table(grid, a, clip, objective == 'weighted_entropy')
-                               for a in config.camera.accuracy])
+        self.gains = LookaheadGains(config, objective)
 
     def reset(self, rng: np.random.Generator | None = None):
         pass
 
     def action_gains(self, view: AgentView) -> np.ndarray:
         """(6,) expected gain of each action (-inf where masked)."""
-        node = np.asarray(view.node, dtype=np.int64)
-        claimed = [self.footprint_bounds[self.lattice.node_index(np.asarray(n))]
-                   for n in view.teammate_next_nodes.values()]
-        excluded = np.asarray(claimed, dtype=np.int64).reshape(-1, 4)
-        logodds = np.ascontiguousarray(view.logodds, dtype=np.float32)
-        gains = np.full(len(ACTION_DELTAS), -np.inf)
-        for a, delta in enumerate(ACTION_DELTAS):
-            if not view.action_mask[a]:
-                continue
-            dest = node + delta
-            r0, r1, c0, c1 = self.footprint_bounds[self.lattice.node_index(dest)]
-            gains[a] = _footprint_gain(logodds, self._gain[dest[2]], self._offset, self._inv_step,
-                                       r0, r1, c0, c1, excluded)
-        return gains
+        return self.gains.single(view.logodds, view.node, view.action_mask, view.teammate_next_nodes.values())
 
     def act(self, view: AgentView) -> int:
         gains = self.action_gains(view)
         return int(np.argmax(gains)) if np.isfinite(gains).any() else 0
 
 
-PLANNERS = {'lawnmower': LawnmowerPlanner, 'random': RandomPlanner, 'greedy': GreedyInformationPlanner}
+class WeightedGreedyPlanner(GreedyInformationPlanner):
+    """Greedy on the class-weighted entropy reduction: the quantity the team reward counts."""
+
+    name = 'greedy_weighted'
+
+    def __init__(self, config: MissionConfig, rng: np.random.Generator | None = None):
+        super().__init__(config, rng, objective='weighted_entropy')
+
+
+PLANNERS = {'lawnmower': LawnmowerPlanner, 'random': RandomPlanner, 'greedy': GreedyInformationPlanner,
+            'greedy_weighted': WeightedGreedyPlanner}
 
 
 def make_planner(name: str, config: MissionConfig, rng: np.random.Generator | None = None, **kwargs):
-    """A planner by name ('lawnmower', 'random', 'greedy')."""
+    """A planner by name ('lawnmower', 'random', 'greedy', 'greedy_weighted')."""
     try:
         cls = PLANNERS[name]
     except KeyError:

@@ -35,6 +35,7 @@ from uav_ipp_agent.camera import CameraModel, likelihood_to_logodds
 from uav_ipp_agent.features import PlanningGrid, actor_planes, critic_planes, map_channels
 from uav_ipp_agent.lattice import N_ACTIONS, Lattice, resolve_moves, sample_start_nodes, team_action_masks
 from uav_ipp_agent.mission import MissionConfig
+from uav_ipp_agent.planners import LookaheadGains
 
 from .comms_model import CommsModel, neighbour_matrix
 from .metrics import mission_metrics
@@ -107,6 +108,7 @@ class BatchedMissions:
         self.camera = CameraModel(config)
         self.sensor = CameraSensor(config)
         self.grid = PlanningGrid(config)
+        self.lookahead = LookaheadGains(config)
         e, n, g = n_envs, self.n_agents, config.grid_size
         self.maps_per_env = n + 1
         self.stack = BeliefStack(config, e * (n + 1), pool_shape=self.grid.shape, n_interest_slots=e)
@@ -255,14 +257,16 @@ class BatchedMissions:
         return team_action_masks(self.lattice, self.nodes, known=self.links)
 
     def actor_observations(self) -> np.ndarray:
-        """(E, N, 7, Bh, Bw) float32 actor planes (features.ACTOR_PLANES)."""
+        """(E, N, 13, Bh, Bw) float32 actor planes (features.ACTOR_PLANES)."""
         e, n = self.n_envs, self.n_agents
         team_nodes = np.repeat(self.nodes, n, axis=0)                 # (E N, N, 3)
         team_bounds = np.repeat(self.bounds, n, axis=0)
         pooled = self.stack.pooled_mean()[self.agent_maps.ravel()]
+        lookahead = self.lookahead.normalized(self.stack.logodds, self.agent_maps.ravel(), self.nodes.reshape(-1, 3),
+                                              self.action_masks().reshape(e * n, -1))
         planes = actor_planes(self.grid, np.tile(np.arange(n), e), n, self.remaining.ravel(), self.budget,
                               self.nodes.reshape(-1, 3), team_nodes, self.links.reshape(e * n, n), pooled,
-                              self.bounds.reshape(-1, 4), team_bounds)
+                              self.bounds.reshape(-1, 4), team_bounds, lookahead)
         return planes.reshape(e, n, *planes.shape[1:])
 
     def critic_state(self) -> np.ndarray:

@@ -22,7 +22,7 @@ from uav_ipp_agent.planners import AgentView
 
 from .batched_world import BatchedMissions
 
-BASELINE_PLANNERS = ('random', 'lawnmower', 'greedy')
+BASELINE_PLANNERS = ('random', 'lawnmower', 'greedy', 'greedy_weighted')
 POLICIES = BASELINE_PLANNERS + ('coma',)
 
 TeamPolicy = Callable[[BatchedMissions], np.ndarray]
@@ -47,7 +47,7 @@ def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: 
 
 
 def observe(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16):
-    """What the actors see now: planes (E, N, 7, Bh, Bw), masks (E, N, A), encoder features or None.
+    """What the actors see now: planes (E, N, 13, Bh, Bw), masks (E, N, A), encoder features or None.
 
     Training rollouts and evaluation both read the actors' inputs through this one function."""
     features = encoded_map_features(missions, policy, chunk) if policy.uses_map_channels else None

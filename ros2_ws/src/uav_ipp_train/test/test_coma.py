@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from uav_ipp_agent.actor import (
+    BASE_PLANES,
     ActorArchitecture,
     ActorInputSpec,
     ActorNetwork,
@@ -22,6 +23,7 @@ from uav_ipp_agent.actor import (
     policy_entropy,
     sample_actions,
 )
+from uav_ipp_agent.features import ACTOR_PLANES, LOOKAHEAD_PLANES
 from uav_ipp_train.learning.coma import (
     ComaConfig,
     ComaLearner,
@@ -32,6 +34,8 @@ from uav_ipp_train.learning.coma import (
     td_lambda_targets,
 )
 from uav_ipp_train.learning.critic import CriticArchitecture, CriticNetwork
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 GRID = (11, 11)
 SMALL_ACTOR = ActorArchitecture(conv_channels=(4,), conv_strides=(2,), hidden=(8,))
@@ -145,7 +149,7 @@ def test_actor_loss_gradient_matches_finite_differences_through_the_network():
     torch.manual_seed(0)
     spec = ActorInputSpec()
     net = ActorNetwork(spec, SMALL_ACTOR).double()
-    planes = torch.rand(6, 7, *GRID, dtype=torch.float64)
+    planes = torch.rand(6, BASE_PLANES, *GRID, dtype=torch.float64)  # what the conv trunk of a 'none' actor reads
     masks = torch.rand(6, 6) > 0.3
     masks[:, 0] = True
     actions = torch.tensor([0, 0, 0, 0, 0, 0])
@@ -192,7 +196,7 @@ def test_policy_entropy_and_sampling():
 def test_critic_gives_every_own_action_in_one_pass_independent_of_its_own_taken_action():
     torch.manual_seed(0)
     critic = CriticNetwork(n_agents=3, n_actions=6, grid_shape=GRID, architecture=SMALL_CRITIC)
-    state, planes = torch.rand(1, 5, *GRID).expand(2, -1, -1, -1), torch.rand(1, 7, *GRID).expand(2, -1, -1, -1)
+    state, planes = torch.rand(1, 5, *GRID).expand(2, -1, -1, -1), torch.rand(1, P, *GRID).expand(2, -1, -1, -1)
     ids = torch.tensor([1, 1])
     joint = torch.tensor([[2, 0, 4], [2, 5, 4]])           # differ only in agent 1's own action
     q = critic(state, planes, ids, joint)
@@ -220,7 +224,7 @@ def tiny_batch(rng, b=2, t=4, n=2, a=6):
     dones = np.zeros((b, t), bool)
     dones[:, -1] = True
     return EpisodeBatch(states=rng.random((b, t, 5, *GRID), dtype=np.float32),
-                        planes=rng.random((b, t, n, 7, *GRID), dtype=np.float32), map_features=None,
+                        planes=rng.random((b, t, n, P, *GRID), dtype=np.float32), map_features=None,
                         masks=masks, actions=actions, rewards=rng.normal(size=(b, t)).astype(np.float32), dones=dones)
 
 
@@ -303,7 +307,7 @@ def test_egocentric_window_recentres_the_world_maps_on_each_uav():
 
     missions = BatchedMissions(load_mission(), 2)
     missions.reset([1, 2])
-    planes = torch.from_numpy(missions.actor_observations().reshape(-1, 7, *GRID))
+    planes = torch.from_numpy(missions.actor_observations().reshape(-1, P, *GRID))
     row, col = grid_position(planes[:, 2])
     nodes = missions.nodes.reshape(-1, 3)
     np.testing.assert_array_equal(row.numpy(), nodes[:, 1])      # planning-grid row = lattice y index
@@ -386,3 +390,41 @@ def test_update_with_an_entropy_bonus_and_a_flat_critic_raises_the_policy_entrop
     stats = learner.update(batch, eps=0.1, rng=np.random.default_rng(0))
     assert stats['advantage_abs'] < 1e-5
     assert mean_entropy() > before + 1e-3
+
+
+# ---- behaviour-cloning warm start from greedy_weighted --------------------------------------------------------
+
+def test_the_greedy_teacher_is_the_greedy_weighted_planner_read_off_the_actor_planes():
+    from uav_ipp_agent.mission import load_mission
+    from uav_ipp_sim.batched_world import BatchedMissions
+    from uav_ipp_sim.team_policies import make_team_policy
+    from uav_ipp_train.learning.coma import greedy_teacher_actions
+
+    config = load_mission()
+    missions = BatchedMissions(config, 3)
+    missions.reset([11, 12, 13])
+    planner = make_team_policy('greedy_weighted', config)
+    planner.reset(missions, np.arange(3))
+    for _ in range(4):
+        planes = torch.from_numpy(missions.actor_observations().reshape(-1, P, *GRID))
+        masks = torch.from_numpy(missions.action_masks().reshape(-1, 6))
+        actions = planner(missions)
+        np.testing.assert_array_equal(greedy_teacher_actions(planes, masks).numpy(), actions.ravel())
+        missions.step(actions)
+
+
+def test_imitation_updates_clone_the_teacher_and_need_a_lookahead_actor():
+    rng = np.random.default_rng(0)
+    batch = tiny_batch(rng, b=4, t=4)
+    batch.planes[..., LOOKAHEAD_PLANES, :, :] = rng.random((4, 4, 2, 6, 1, 1), dtype=np.float32)
+    with pytest.raises(ValueError, match='lookahead actor'):
+        make_learner().update(batch, 0.0, np.random.default_rng(0), imitate=True)
+    torch.manual_seed(0)
+    learner = ComaLearner(ActorNetwork(ActorInputSpec(lookahead=True), SMALL_ACTOR),
+                          CriticNetwork(2, 6, GRID, SMALL_CRITIC), ComaConfig(batch_size=16, data_passes=4))
+    first = learner.update(batch, 0.0, np.random.default_rng(1), imitate=True)
+    for seed in range(2, 30):
+        last = learner.update(batch, 0.0, np.random.default_rng(seed), imitate=True)
+    assert last['actor_loss'] < 0.5 * first['actor_loss']
+    assert last['imitation_agreement'] > 0.9 > first['imitation_agreement']
+    assert 'imitation_agreement' not in learner.update(batch, 0.0, np.random.default_rng(0))

@@ -12,6 +12,7 @@ from ament_index_python.packages import get_package_prefix
 
 from uav_ipp_agent.encoders import EncoderArtifactError, load_map_encoder
 from uav_ipp_agent.features import MAP_CHANNELS
+from uav_ipp_sim.team_policies import BASELINE_PLANNERS
 from uav_ipp_train.adr.collect_maps_cli import main as collect_main
 from uav_ipp_train.adr.fit_encoder_cli import main as fit_main
 from uav_ipp_train.adr.map_collection import plan_missions, scenario_variants
@@ -41,7 +42,7 @@ def test_collector_stores_labelled_full_resolution_map_channels(tiny_dataset):
     assert tiny_dataset.labels == ['strip'] * 3 + ['corner'] * 3  # mission i flies variant i % 4
     info = tiny_dataset.metadata['info']
     assert info['channels'] == list(MAP_CHANNELS) and info['source'] == 'env_rollouts'
-    assert info['policies'] == ['random', 'lawnmower', 'greedy']
+    assert info['policies'] == list(BASELINE_PLANNERS)
     maps = tiny_dataset.read(range(6))
     assert maps.min() >= 0.0 and maps.max() <= 1.0
     probability, entropy, latest, footprints = maps[:, 0], maps[:, 1], maps[:, 2], maps[:, 3]

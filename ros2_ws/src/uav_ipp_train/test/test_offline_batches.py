@@ -2,9 +2,12 @@
 exactly the recorded ones, in episode and step order."""
 import numpy as np
 
+from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_train.data.episode_dataset import FORMAT_NAME, FORMAT_VERSION, Episode, episode_batch_arrays, write_episode
 from uav_ipp_train.learning import train_offline_cli
 from uav_ipp_train.learning.coma import ComaLearner
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 N_AGENTS, N_ACTIONS, GRID = 2, 6, (11, 11)
 
@@ -19,7 +22,7 @@ def synthetic_episode(episode_id, rewards, seed=0):
     terminated[-1] = True
     arrays = {'actions': rng.integers(0, 5, (t, N_AGENTS)).astype(np.uint8), 'action_masks': masks,
               'policy_probs': np.full((t, N_AGENTS, N_ACTIONS), np.nan, np.float32),
-              'actor_inputs': rng.random((t, N_AGENTS, 7, *GRID), dtype=np.float32),
+              'actor_inputs': rng.random((t, N_AGENTS, P, *GRID), dtype=np.float32),
               'state': rng.random((t, 5, *GRID), dtype=np.float32),
               'rewards': np.asarray(rewards, np.float32),
               'remaining_budget': np.tile(np.arange(t - 1, -1, -1, dtype=np.uint16)[:, None], (1, N_AGENTS)),

@@ -14,6 +14,10 @@ from uav_ipp_train.learning import train_offline_cli
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[4] / 'tests' / 'ros_processes'))
 from publish_transitions import mission_transitions  # noqa: E402  (real in-process missions as Transition msgs)
 
+from uav_ipp_agent.features import ACTOR_PLANES
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
+
 
 def test_offline_updates_from_episode_files_write_a_loadable_changed_policy(tmp_path):
     config = MissionConfig(n_agents=4, budget=4)
@@ -32,7 +36,7 @@ def test_offline_updates_from_episode_files_write_a_loadable_changed_policy(tmp_
     changed = [not torch.equal(a, b) for a, b in zip(tuned.network.state_dict().values(),
                                                    shipped.network.state_dict().values())]
     assert any(changed)
-    planes = np.zeros((2, 7, 11, 11), np.float32)
+    planes = np.zeros((2, P, 11, 11), np.float32)
     masks = np.ones((2, 6), bool)
     assert tuned.act(planes, masks).shape == (2,)
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from uav_ipp_agent.actor import ActorArchitecture, ActorPolicy, PolicyArtifactError
+from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_sim.team_policies import ActorTeamPolicy
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
@@ -21,6 +22,8 @@ from uav_ipp_train.learning.training import (
     TrainConfig,
     Trainer,
 )
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_cycle=2, cycles=2, eps_anneal_cycles=4,
                    coma=ComaConfig(data_passes=2, batch_size=40, actor_lr=1e-3, critic_lr=1e-3),
@@ -75,7 +78,7 @@ def test_policy_artifact_flies_the_same_and_refuses_corruption(tmp_path):
     policy = ActorPolicy.load(tmp_path / 'run' / 'last_policy.pt', expected_grid_shape=(11, 11))
     missions = trainer.groups[0][1]
     missions.reset([5, 6])
-    planes = missions.actor_observations().reshape(-1, 7, 11, 11)
+    planes = missions.actor_observations().reshape(-1, P, 11, 11)
     masks = missions.action_masks().reshape(-1, 6)
     np.testing.assert_array_equal(policy.act(planes, masks), trainer.policy.act(planes, masks))
     assert policy.info['cycle'] == 1 and policy.info['train_config']['preset'] == 'test'

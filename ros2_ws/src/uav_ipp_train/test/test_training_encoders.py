@@ -11,10 +11,13 @@ from uav_ipp_agent.actor import (
     encoder_file_for,
 )
 from uav_ipp_agent.encoders import AutoEncoderMapEncoder, ConvAutoEncoder, PCAEncoder
+from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_sim.team_policies import ActorTeamPolicy, encoded_map_features
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
 from uav_ipp_train.learning.training import TrainConfig, Trainer
+
+P = len(ACTOR_PLANES)  # actor planes per UAV
 
 MAP_SHAPE = (4, 493, 493)
 TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_cycle=2, cycles=1,
@@ -48,7 +51,7 @@ def test_pca_policy_trains_exports_and_flies_with_its_encoder(tmp_path):
     np.testing.assert_allclose(features, one_by_one, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(ActorTeamPolicy(policy)(missions), ActorTeamPolicy(trainer.policy)(missions))
 
-    planes = missions.actor_observations().reshape(-1, 7, 11, 11)
+    planes = missions.actor_observations().reshape(-1, P, 11, 11)
     with pytest.raises(ValueError, match='map features'):
         policy.act(planes, missions.action_masks().reshape(-1, 6))
 
@@ -66,7 +69,7 @@ def test_vector_encoder_joins_the_head_and_shapes_are_checked(tmp_path):
     assert spec.vector_dim == 64 and spec.spatial_channels == 3
     policy = ActorPolicy(ActorNetwork(spec), ae)
     rng = np.random.default_rng(0)
-    planes = rng.random((3, 7, 11, 11), dtype=np.float32)
+    planes = rng.random((3, P, 11, 11), dtype=np.float32)
     features = policy.encode_maps(rng.random((3, *MAP_SHAPE), dtype=np.float32))
     masks = np.ones((3, 6), bool)
     masks[:, 4] = False

@@ -29,6 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from uav_ipp_agent.actor import ActorNetwork, actor_inputs, bounded_policy, policy_entropy
+from uav_ipp_agent.features import LOOKAHEAD_PLANES
 from uav_ipp_train.learning.critic import CriticNetwork
 
 OPTIMIZERS = ('adam', 'sgd', 'rmsprop')
@@ -49,6 +50,8 @@ class ComaConfig:
     data_passes: int = 2
     batch_size: int = 120          # agent-samples (one UAV at one step) per gradient step
     entropy_coef: float = 0.0      # optional entropy bonus on the actor loss (not in the paper: 0 = off)
+    imitation_lr: float = 1e-3     # Adam rate of the behaviour-cloning warm start (`update(imitate=True)`)
+    imitation_coef: float = 0.0    # weight of the greedy teacher's cross-entropy in the COMA actor loss
 
     def __post_init__(self):
         if self.optimizer not in OPTIMIZERS:
@@ -66,7 +69,7 @@ class EpisodeBatch:
     """Complete episodes, B of them with T steps each (arrays numpy, leading axes (B, T))."""
 
     states: np.ndarray              # (B, T, 5, Bh, Bw) critic planes before step t's actions
-    planes: np.ndarray              # (B, T, N, 7, Bh, Bw) each agent's actor planes
+    planes: np.ndarray              # (B, T, N, 13, Bh, Bw) each agent's actor planes
     map_features: np.ndarray | None  # (B, T, N, *encoder output) or None for the 'none' encoder
     masks: np.ndarray               # (B, T, N, A) bool
     actions: np.ndarray             # (B, T, N) int64 chosen actions
@@ -121,6 +124,24 @@ def coma_actor_loss(logits: torch.Tensor, masks: torch.Tensor, actions: torch.Te
     return loss, {'policy_entropy': float(entropy.detach().mean()), 'advantage_abs': float(advantage.abs().mean())}
 
 
+def greedy_teacher_actions(planes: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """``(S,)`` the move of largest lookahead gain among the allowed ones: the decision of the
+    `greedy_weighted` planner, read off the actor planes it was computed for (ties: lowest action)."""
+    gains = planes[:, LOOKAHEAD_PLANES, 0, 0].masked_fill(~masks, float('-inf'))
+    return gains.argmax(dim=1)
+
+
+def imitation_loss(logits: torch.Tensor, masks: torch.Tensor, teacher: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """Cross-entropy of the masked policy (eps = 0) on the teacher's actions, and the share it agrees on."""
+    masks = masks | ~masks.any(dim=-1, keepdim=True)
+    log_probs = F.log_softmax(logits.masked_fill(~masks, float('-inf')), dim=-1)
+    loss = -log_probs.gather(1, teacher[:, None])[:, 0].mean()
+    agree = float((log_probs.argmax(dim=1) == teacher).float().mean())
+    probs = log_probs.exp()
+    return loss, {'policy_entropy': float(policy_entropy(probs).detach().mean()), 'advantage_abs': 0.0,
+                  'imitation_agreement': agree}
+
+
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """``theta_target <- (1 - tau) theta_target + tau theta_online`` for every parameter and buffer."""
     with torch.no_grad():
@@ -156,6 +177,8 @@ class ComaLearner:
         self.target_critic = copy.deepcopy(critic).requires_grad_(False)
         self.actor_optimizer = make_optimizer(actor.parameters(), config.actor_lr, config)
         self.critic_optimizer = make_optimizer(critic.parameters(), config.critic_lr, config)
+        # the warm start's own optimizer: cloning needs ~20x the RL rate, and COMA then starts with fresh moments
+        self.imitation_optimizer = torch.optim.Adam(actor.parameters(), lr=config.imitation_lr)
 
     # -- data -------------------------------------------------------------------------------------
     @staticmethod
@@ -199,9 +222,15 @@ class ComaLearner:
         return targets.transpose(0, 1).reshape(-1)
 
     # -- one update -------------------------------------------------------------------------------
-    def update(self, batch: EpisodeBatch, eps: float, rng: np.random.Generator) -> dict[str, float]:
-        """Critic passes, then actor passes, on one batch of episodes; returns mean losses and diagnostics."""
+    def update(self, batch: EpisodeBatch, eps: float, rng: np.random.Generator,
+               imitate: bool = False) -> dict[str, float]:
+        """Critic passes, then actor passes, on one batch of episodes; returns mean losses and diagnostics.
+
+        ``imitate``: the actor passes clone the greedy teacher (`greedy_teacher_actions`, a lookahead
+        actor only) instead of following the counterfactual advantage; the critic learns as always."""
         cfg = self.config
+        if (imitate or cfg.imitation_coef) and not self.actor.spec.lookahead:
+            raise ValueError('imitation of the greedy teacher needs a lookahead actor (ActorInputSpec.lookahead)')
         samples = self.flatten(batch)
         n = batch.n_samples
         critic_losses, critic_norms, target_means = [], [], []
@@ -220,17 +249,26 @@ class ComaLearner:
 
         with torch.no_grad():
             q_all = self._critic_q(self.critic, samples)
-        actor_losses, actor_norms, entropies, advantages = [], [], [], []
+        actor_losses, actor_norms, entropies, advantages, agreements = [], [], [], [], []
+        optimizer = self.imitation_optimizer if imitate else self.actor_optimizer
         for _ in range(cfg.data_passes):
             for index in minibatches(n, cfg.batch_size, rng):
                 features = samples['map_features'][index] if 'map_features' in samples else None
                 logits = self.actor(*actor_inputs(self.actor.spec, samples['planes'][index], features))
-                loss, info = coma_actor_loss(logits, samples['masks'][index], samples['actions'][index],
-                                             q_all[index], eps, cfg.entropy_coef)
-                self.actor_optimizer.zero_grad()
+                if imitate:
+                    teacher = greedy_teacher_actions(samples['planes'][index], samples['masks'][index])
+                    loss, info = imitation_loss(logits, samples['masks'][index], teacher)
+                    agreements.append(info['imitation_agreement'])
+                else:
+                    loss, info = coma_actor_loss(logits, samples['masks'][index], samples['actions'][index],
+                                                 q_all[index], eps, cfg.entropy_coef)
+                    if cfg.imitation_coef:   # keeps fine-tuning near the teacher while the critic is rough
+                        teacher = greedy_teacher_actions(samples['planes'][index], samples['masks'][index])
+                        loss = loss + cfg.imitation_coef * imitation_loss(logits, samples['masks'][index], teacher)[0]
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms.append(float(nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_norm_clip)))
-                self.actor_optimizer.step()
+                optimizer.step()
                 actor_losses.append(float(loss.detach()))
                 entropies.append(info['policy_entropy'])
                 advantages.append(info['advantage_abs'])
@@ -240,14 +278,16 @@ class ComaLearner:
         return {'critic_explained_variance': explained, 'critic_loss': float(np.mean(critic_losses)), 'actor_loss': float(np.mean(actor_losses)),
                 'mean_q': float(q_taken_all.mean()), 'td_target': float(np.mean(target_means)),
                 'policy_entropy': float(np.mean(entropies)), 'advantage_abs': float(np.mean(advantages)),
-                'critic_grad_norm': float(np.mean(critic_norms)), 'actor_grad_norm': float(np.mean(actor_norms))}
+                'critic_grad_norm': float(np.mean(critic_norms)), 'actor_grad_norm': float(np.mean(actor_norms)),
+                **({'imitation_agreement': float(np.mean(agreements))} if imitate else {})}
 
     # -- checkpointing ------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {'actor': self.actor.state_dict(), 'critic': self.critic.state_dict(),
                 'target_critic': self.target_critic.state_dict(),
                 'actor_optimizer': self.actor_optimizer.state_dict(),
-                'critic_optimizer': self.critic_optimizer.state_dict()}
+                'critic_optimizer': self.critic_optimizer.state_dict(),
+                'imitation_optimizer': self.imitation_optimizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_state_dict(state['actor'])
@@ -255,3 +295,5 @@ class ComaLearner:
         self.target_critic.load_state_dict(state['target_critic'])
         self.actor_optimizer.load_state_dict(state['actor_optimizer'])
         self.critic_optimizer.load_state_dict(state['critic_optimizer'])
+        if 'imitation_optimizer' in state:   # checkpoints written before the warm start existed have none
+            self.imitation_optimizer.load_state_dict(state['imitation_optimizer'])

@@ -50,7 +50,7 @@ class CriticArchitecture:
 
 
 class CriticNetwork(nn.Module):
-    """``Q (B, A)`` from state planes ``(B, 5, Bh, Bw)``, agent planes ``(B, 7, Bh, Bw)``, and the one-hots."""
+    """``Q (B, A)`` from state planes ``(B, 5, Bh, Bw)``, agent planes ``(B, 13, Bh, Bw)``, and the one-hots."""
 
     def __init__(self, n_agents: int, n_actions: int, grid_shape=(11, 11),
                  architecture: CriticArchitecture = CriticArchitecture()):

@@ -1,7 +1,7 @@
 """PettingZoo `ParallelEnv` of one multi-UAV mapping mission (a `BatchedMissions` of one).
 
 Agents are ``uav_0 .. uav_{N-1}``. Each observation is a dict with ``observation``: the actor planes
-(7, 11, 11) float32 (`uav_ipp_agent.features.ACTOR_PLANES`) and ``action_mask``: (6,) int8, 1 where
+(13, 11, 11) float32 (`uav_ipp_agent.features.ACTOR_PLANES`) and ``action_mask``: (6,) int8, 1 where
 the action is allowed. `state()` is the critic's global state (5, 11, 11) float32. All agents act every
 step and share the team reward; the episode terminates when the budget is spent.
 """

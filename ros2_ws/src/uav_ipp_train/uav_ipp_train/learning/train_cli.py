@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument('--encoder', choices=('none', 'pca', 'ae', 'uae'))
     group.add_argument('--encoder-path', help='encoder artifact (.npz from fit_encoder) for pca / ae / uae')
     group.add_argument('--cycles', type=int)
+    group.add_argument('--lookahead', action=argparse.BooleanOptionalAction, default=None,
+                       help='the actor reads the lookahead planes (expected gain of each move)')
+    group.add_argument('--imitation-cycles', type=int,
+                       help='first cycles clone greedy_weighted (behaviour-cloning warm start; needs --lookahead)')
     group.add_argument('--seed', type=int)
     group.add_argument('--threads', type=int, help='torch CPU threads')
     group.add_argument('--n-envs', type=int, help='missions stepped at once')
@@ -54,8 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-_TRAIN_OVERRIDES = ('mission_path', 'scenarios', 'encoder', 'encoder_path', 'cycles', 'seed', 'threads', 'n_envs',
-                    'episodes_per_cycle', 'eval_every', 'eval_missions', 'patience')
+_TRAIN_OVERRIDES = ('mission_path', 'scenarios', 'encoder', 'encoder_path', 'lookahead', 'imitation_cycles', 'cycles',
+                    'seed', 'threads', 'n_envs', 'episodes_per_cycle', 'eval_every', 'eval_missions', 'patience')
 _COMA_OVERRIDES = ('data_passes', 'batch_size')
 
 

@@ -77,11 +77,11 @@ from uav_ipp_agent.actor import (
 )
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.encoders import library_versions, load_encoder
-from uav_ipp_agent.features import MAP_CHANNELS
+from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.team_policies import ActorTeamPolicy, observe
-from uav_ipp_sim.terrain import PAPER_SCENARIOS
+from uav_ipp_sim.terrain import GENERATED_SCENARIOS, PAPER_SCENARIOS
 from uav_ipp_train.learning.coma import ComaConfig, ComaLearner, EpisodeBatch
 from uav_ipp_train.learning.critic import CriticArchitecture, CriticNetwork
 from uav_ipp_train.learning.evaluation import run_missions
@@ -113,6 +113,8 @@ class TrainConfig:
     reward_beta: float = -0.5
     encoder: str = 'none'                  # none | pca | ae | uae
     encoder_path: str = ''                 # artifact for pca / ae / uae
+    lookahead: bool = False                # the actor reads the lookahead planes (features.ACTOR_PLANES 7-12)
+    imitation_cycles: int = 0              # first cycles clone greedy_weighted's decisions (lookahead only)
     n_envs: int = 30                       # missions stepped at once
     episodes_per_cycle: int = 30           # a multiple of n_envs
     cycles: int = 1300
@@ -141,6 +143,8 @@ class TrainConfig:
             raise ValueError(f'n_envs {self.n_envs} must give every scenario of {self.scenarios} a mission')
         if self.episodes_per_cycle < self.n_envs or self.episodes_per_cycle % self.n_envs:
             raise ValueError(f'episodes_per_cycle {self.episodes_per_cycle} must be a multiple of n_envs {self.n_envs}')
+        if self.imitation_cycles and not self.lookahead:
+            raise ValueError('imitation_cycles > 0 clones the greedy teacher from the lookahead planes: set lookahead')
         if self.eval_metric not in EVAL_METRICS:
             raise ValueError(f'eval_metric must be one of {sorted(EVAL_METRICS)}, got {self.eval_metric!r}')
         for name in ('cycles', 'eval_every', 'eval_missions', 'eval_window', 'patience', 'checkpoint_every',
@@ -177,6 +181,15 @@ PRESETS: dict[str, TrainConfig] = {
     # The shipped default policy, <= 30 min on the 2-core machine (1.1 s per cycle measured by
     # bench/bench_training.py, + 27 validations of ~4 s): the three scenarios mixed, 1300 cycles of 30 missions.
     'default': TrainConfig(preset='default'),
+    # The shipped policy since the lookahead planes (docs/experiments/lookahead.md): the actor also reads the
+    # expected gain of each move, weighted 20 in its logits at initialization (about greedy_weighted's flight),
+    # clones greedy_weighted for 30 cycles (DAgger-style: on its own rollouts) while the critic learns, then
+    # COMA fine-tunes it at a lower rate with the teacher's cross-entropy kept in the loss (plain COMA from the
+    # clone lost a third of its validation quality in 20 cycles); random_field joins the paper's scenarios.
+    'lookahead': TrainConfig(preset='lookahead', scenarios=GENERATED_SCENARIOS, lookahead=True,
+                             actor=ActorArchitecture(lookahead_init_scale=20.0), imitation_cycles=30, cycles=300,
+                             eps_start=0.05, eps_end=0.02, eps_anneal_cycles=150, eval_every=20, patience=8,
+                             coma=ComaConfig(actor_lr=2e-5, imitation_coef=0.5)),
     # The paper's scale (mission-parameters.md): 1500 cycles of 5 passes x 600-sample batches, Adam with the
     # IROS code's learning rates (the paper's "momentum 0.9" read as Adam's beta1), patience 100 cycles.
     'paper': TrainConfig(preset='paper', n_envs=18, episodes_per_cycle=18, cycles=1500, eps_anneal_cycles=1500,
@@ -257,7 +270,7 @@ class Trainer:
             encoder = load_encoder(self.encoder_path, expected_kind=config.encoder,
                                    expected_input_shape=(len(MAP_CHANNELS), self.base_mission.grid_size,
                                                          self.base_mission.grid_size))
-        actor = ActorNetwork(ActorInputSpec.for_encoder(encoder, grid_shape), config.actor)
+        actor = ActorNetwork(ActorInputSpec.for_encoder(encoder, grid_shape, config.lookahead), config.actor)
         critic = CriticNetwork(self.n_agents, actor.spec.n_actions, grid_shape, config.critic)
         self.learner = ComaLearner(actor, critic, config.coma)
         self.policy = ActorPolicy(actor, encoder)
@@ -297,7 +310,7 @@ class Trainer:
                                           for _, m in self.groups])
         grid = self.groups[0][1].grid.shape
         states = np.zeros((e, t_steps, 5, *grid), np.float32)
-        planes = np.zeros((e, t_steps, n, 7, *grid), np.float32)
+        planes = np.zeros((e, t_steps, n, len(ACTOR_PLANES), *grid), np.float32)
         features = None
         if self.policy.uses_map_channels:
             features = np.zeros((e, t_steps, n, *self.policy.spec.encoder_output_shape), np.float32)
@@ -366,7 +379,7 @@ class Trainer:
         started = time.perf_counter()
         batch, rollout = self.collect(eps)
         collected = time.perf_counter()
-        update = self.learner.update(batch, eps, self.rng)
+        update = self.learner.update(batch, eps, self.rng, imitate=self.cycle < self.config.imitation_cycles)
         finished = time.perf_counter()
         self.cycle += 1
         row = {'cycle': self.cycle, 'episodes': self.episodes, 'env_steps': self.env_steps, 'eps': eps,
