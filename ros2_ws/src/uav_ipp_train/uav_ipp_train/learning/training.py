@@ -183,13 +183,13 @@ PRESETS: dict[str, TrainConfig] = {
     'default': TrainConfig(preset='default'),
     # The shipped policy since the lookahead planes (docs/experiments/lookahead.md): the actor also reads the
     # expected gain of each move, weighted 20 in its logits at initialization (about greedy_weighted's flight),
-    # clones greedy_weighted for 30 cycles (DAgger-style: on its own rollouts) while the critic learns, then
+    # clones greedy_weighted for 20 cycles (DAgger-style: on its own rollouts) while the critic learns, then
     # COMA fine-tunes it at a lower rate with the teacher's cross-entropy kept in the loss (plain COMA from the
     # clone lost a third of its validation quality in 20 cycles); random_field joins the paper's scenarios.
     'lookahead': TrainConfig(preset='lookahead', scenarios=GENERATED_SCENARIOS, lookahead=True,
-                             actor=ActorArchitecture(lookahead_init_scale=20.0), imitation_cycles=30, cycles=300,
-                             eps_start=0.05, eps_end=0.02, eps_anneal_cycles=150, eval_every=20, patience=8,
-                             coma=ComaConfig(actor_lr=2e-5, imitation_coef=0.5)),
+                             actor=ActorArchitecture(lookahead_init_scale=20.0), imitation_cycles=20, cycles=100,
+                             eps_start=0.05, eps_end=0.02, eps_anneal_cycles=100, eval_every=10, patience=8,
+                             coma=ComaConfig(actor_lr=2e-5, imitation_lr=1e-4, imitation_coef=0.5)),
     # The paper's scale (mission-parameters.md): 1500 cycles of 5 passes x 600-sample batches, Adam with the
     # IROS code's learning rates (the paper's "momentum 0.9" read as Adam's beta1), patience 100 cycles.
     'paper': TrainConfig(preset='paper', n_envs=18, episodes_per_cycle=18, cycles=1500, eps_anneal_cycles=1500,
@@ -364,8 +364,10 @@ class Trainer:
         scores['cycle'] = self.cycle
         self.evaluations.append(scores)
         value = scores[self.config.eval_metric]
-        better = (self.best is None or (value < self.best['value'] if EVAL_METRICS[self.config.eval_metric] == 'min'
-                                        else value > self.best['value']))
+        # the validation before the first cycle scores the untrained network: never the one to export
+        lower_is_better = EVAL_METRICS[self.config.eval_metric] == 'min'
+        better = self.cycle > 0 and (self.best is None or (value < self.best['value'] if lower_is_better
+                                                           else value > self.best['value']))
         if better:
             self.best = {'cycle': self.cycle, 'value': value, 'scores': dict(scores)}
             self.export_policy(self.run_dir / 'policy.pt', scores)
