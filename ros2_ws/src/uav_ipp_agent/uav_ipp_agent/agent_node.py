@@ -427,6 +427,7 @@ class AgentNode(Node):
         return True
 
     def _finish(self, failed: bool = False):
+        self._watch()  # a short mission may end between two periodic checks: the record must hold every alarm
         if failed:
             self.state = AgentStatus.STATE_FAILED
         else:
