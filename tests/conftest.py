@@ -30,7 +30,18 @@ def ros_domain_id():
 @pytest.fixture
 def ros_env(ros_domain_id) -> dict:
     """Environment for child processes: loopback discovery, the test's own domain, unbuffered output."""
+    return _child_env(ros_domain_id)
+
+
+@pytest.fixture(scope='module')
+def module_ros_env():
+    """`ros_env` on a domain leased for a whole test module (a reference run its tests share)."""
+    from uav_ipp_train.bringup.launcher import lease_ros_domain
+    with lease_ros_domain(_base_domain() + next(_domain_offsets)) as domain:
+        yield _child_env(domain)
+
+
+def _child_env(domain: int) -> dict:
     env = dict(os.environ)
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(ros_domain_id),
-               PYTHONUNBUFFERED='1')
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
     return env

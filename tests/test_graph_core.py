@@ -185,10 +185,14 @@ def test_graph_has_one_agent_per_uav_with_its_namespace():
     specs = mission_graph(config, GraphOptions(planner='random', output_dir='/tmp/run'))
     assert [s.label for s in specs] == ['sim', 'comms_relay', 'uav0', 'uav1', 'uav2', 'uav3']
     command = node_command(specs[3], '/tmp/run/mission.yaml')
-    assert command[1:] == ['--ros-args', '-r', '__node:=agent', '-r', '__ns:=/uav1', '--params-file',
+    assert command[1:] == ['--ros-args', '--enclave', '/uav_ipp/uav1', '-r', '__node:=agent', '-r', '__ns:=/uav1',
+                           '--params-file',
                            '/tmp/run/mission.yaml', '-p', 'uav_id:=1', '-p', 'planner:=random', '-p',
                            'comms_wait_timeout:=3.0', '-p', 'mode:=lockstep', '-p', 'sim_timeout:=10.0', '-p',
                            'output_dir:=/tmp/run/agents']
+    keyed = mission_graph(config, GraphOptions(team_key_file='/run/team.key'))
+    assert all(spec.parameters['team_key_file'] == '/run/team.key' for spec in keyed)
+    assert not any('team_key_file' in spec.parameters for spec in specs)
     drivers = mission_graph(config, GraphOptions(planner='random', mode='drivers', real_time_factor=3.0))
     sim, relay, agent = drivers[0].parameters, drivers[1].parameters, drivers[3].parameters
     assert sim['mode'] == relay['mode'] == agent['mode'] == 'drivers' and sim['real_time_factor'] == 3.0
@@ -275,3 +279,15 @@ def test_a_stamp_flood_never_evicts_the_steps_own_image_or_pose():
     newest = {k: k for k in range(20)}
     AgentNode._trim(newest, None)             # no sim seen (hardware): the newest entries stay
     assert sorted(newest) == list(range(12, 20))
+
+
+def test_every_run_gets_a_fresh_team_key_unless_told_otherwise(tmp_path):
+    from uav_ipp_agent.team_auth import key_file_is_private, load_key
+    from uav_ipp_train.bringup.launcher import NO_TEAM_KEY, team_key
+    first, second = team_key('', str(tmp_path / 'a')), team_key('', str(tmp_path / 'b'))
+    assert key_file_is_private(first) and load_key(first) != load_key(second)
+    assert team_key(NO_TEAM_KEY, str(tmp_path)) == ''                 # the explicit unauthenticated graph
+    assert team_key(first, str(tmp_path / 'c')) == first and not (tmp_path / 'c').exists()
+    (tmp_path / 'short.key').write_text('abcd')
+    with pytest.raises(MissionConfigError, match='at least'):
+        team_key(str(tmp_path / 'short.key'), str(tmp_path))

@@ -4,8 +4,9 @@
                           [--signal LABEL:STEP:SIGNAL ...] [--timeout S]
 
 --inject-uav K: once /mission/state reaches step STEP, publish bad inputs straight to UAV K's topics
-(camera/image_raw, pose, comms/in), as a faulty driver or a rogue radio would; the numbers of each
-kind are in INJECTED. --signal uav1:1:KILL sends SIGKILL to process uav1 of the run (pid from
+(camera/image_raw, pose, comms/in), as a faulty driver or a faulty teammate's radio would (its packets
+carry the run's team tag, RUN/team.key: they test the checks behind the tag); the numbers of each kind
+are in INJECTED. --signal uav1:1:KILL sends SIGKILL to process uav1 of the run (pid from
 RUN/processes.json) once the mission reaches step 1; processes stopped with STOP are continued
 after the mission ends. Prints one JSON line: the last AgentStatus of every UAV, the final mission
 phase, what was injected and signalled.
@@ -24,6 +25,8 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from uav_ipp_msgs.msg import AgentStatus, CommsPacket, MeasurementPatch, MissionState
+
+from uav_ipp_agent.team_auth import TeamAuth
 
 LATCHED = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE,
                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
@@ -66,8 +69,8 @@ def packet(sender, sequence, step, patches=None, position=(0.0, 0.0, 5.0)):
 
 
 def bad_inputs(own_id: int, n_agents: int, step: int):
-    """(topic kind, message) pairs; the good fake packets are for step + 2 (inside the agent's window)."""
-    ahead = step + 2
+    """(topic kind, message) pairs; the good fake packets are for step + 1 (inside the agent's window)."""
+    ahead = step + 1
     teammate = (own_id + 1) % n_agents
     yield 'packet', packet(teammate, 1_000_000, ahead)                  # accepted ...
     yield 'packet', packet(teammate, 1_000_000, ahead)                  # ... and its duplicate
@@ -120,6 +123,7 @@ def main() -> int:
         node.create_subscription(AgentStatus, f'/uav{i}/status', lambda m, i=i: statuses.update({i: status_dict(m)}),
                                  LATCHED)
     pubs = {}
+    key_file = pathlib.Path(args.run_dir) / 'team.key' if args.run_dir else None
     if args.inject_uav is not None:
         k = args.inject_uav
         pubs = {'image': node.create_publisher(Image, f'/uav{k}/camera/image_raw', qos_profile_sensor_data),
@@ -144,9 +148,10 @@ def main() -> int:
         if pubs and injected_at is None and running and msg.step >= args.inject_at and \
                 matched_since is not None and time.monotonic() - matched_since > 1.0:
             injected_at = int(msg.step)
+            auth = TeamAuth.from_file(str(key_file) if key_file is not None and key_file.exists() else '')
             for kind, bad in bad_inputs(args.inject_uav, args.n_agents, injected_at):
-                if kind == 'packet':  # reliable: one burst
-                    pubs[kind].publish(bad)
+                if kind == 'packet':  # reliable: one burst, signed like a faulty teammate's (it holds the key)
+                    pubs[kind].publish(auth.sign(bad))
                     continue
                 # Best effort may lose a sample (a busy reader's queue overflows): resend until the agent's
                 # status shows it counted, like a real driver on a lossy link.

@@ -18,7 +18,12 @@ Two modes (`mode`):
             bracketed by pose samples, fuse and share, decide, command the next waypoint); teammates'
             packets are fused as they arrive. docs/drivers.md is the contract.
 Bad inputs are logged, counted in the AgentStatus counters and dropped; the node keeps running. It never
-subscribes to ground truth.
+subscribes to ground truth. With `team_key_file` (the launcher makes a fresh key per run) it signs its
+CommsPackets and AgentStatus and obeys only CommsPackets and MissionState that carry the team's tag
+(`team_auth`); the others are counted (`unauthenticated_messages`) and dropped. In lock-step mode it then
+measures only the image and pose that the signed mission state of the step attests (`frame_digests`);
+another frame with the step's stamp is counted (rejected_images / rejected_poses) and dropped. Without a
+key it says so, as an error, at start and in every status message.
 With planner:=coma the node refuses to start (exit code 2, a one-line reason) when the policy or
 encoder artifact is missing, corrupt or does not match the mission.
 """
@@ -48,7 +53,7 @@ from .graph_watch import PublisherWatch
 from .mission import MissionConfigError
 from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
 from .packets import pack_patches
-from .rejections import COUNTERS, REJECTED_POSES, Rejected
+from .rejections import COUNTERS, REJECTED_IMAGES, REJECTED_POSES, UNAUTHENTICATED, Rejected
 from .ros_messages import (
     declare_mission,
     declare_parameters,
@@ -60,6 +65,7 @@ from .ros_messages import (
     stamp_ns,
     time_msg,
 )
+from .team_auth import FRAME_DIGEST_BYTES, TeamAuth, TeamKeyError, frame_digest, pose_bytes
 from .waypoint_cycle import CycleConfig, CycleState, WaypointCycle
 
 LOG_BURST = 10  # rejection log lines per counter and second (all are counted)
@@ -84,12 +90,18 @@ PARAMETERS = (
     ('output_dir', '', 'if set, write uav<N>.npz (belief, path, decisions, counters) there when the mission ends'),
     ('comms_wait_timeout', 3.0, 's to wait for the round-end marker after sending the own packet '
                                 '(then decide with the packets received; the rule on hardware)'),
-    ('wait_for_comms', True, 'report ready only once comms/out has a subscriber and comms/in a publisher'),
+    ('wait_for_comms', True, 'report ready only once the radio (radio_node) reads comms/out and writes comms/in, '
+                             'and every reader of comms/out the graph shows is matched'),
+    ('radio_node', '/comms_relay', "the node that carries comms/out to teammates ('' = any node): an outside "
+                                   'reader of comms/out must not make the agent ready before the radio'),
     ('map_publish_period', 1.0, 's between two map publications (wall time; the final map is always published)'),
     ('status_period', 1.0, 's between two status heartbeats'),
     ('lattice_tolerance', 0.5, 'm a pose may be off its lattice node'),
     ('max_patches', 4, 'most MeasurementPatches one packet may carry'),
+    ('team_key_file', '', "team key (hex) to sign and check team messages (uav_ipp_agent.team_auth); '' = "
+                          'unauthenticated: any node on the domain can forge packets and mission state'),
 )
+UNAUTHENTICATED_WARNING = 'UNAUTHENTICATED: no team_key_file, forged team messages cannot be told apart'
 
 
 class StartupError(RuntimeError):
@@ -125,11 +137,16 @@ class AgentNode(Node):
         self.output_dir = p['output_dir']
         self.comms_wait_timeout = float(p['comms_wait_timeout'])
         self.wait_for_comms = bool(p['wait_for_comms'])
+        self.radio_node = str(p['radio_node'])
         self.map_period = float(p['map_publish_period'])
         self.mode = p['mode']
         if self.mode not in ('lockstep', 'drivers'):
             raise StartupError(f"mode {self.mode!r} is not 'lockstep' or 'drivers'")
         self.drivers = self.mode == 'drivers'
+        try:
+            self.auth = TeamAuth.from_file(p['team_key_file'])
+        except TeamKeyError as error:
+            raise StartupError(str(error)) from error
         try:
             decider = make_decider(self.planner_name, self.mission, self.uav_id, p['policy_path'], p['encoder_path'])
             self.core = OnboardAgent(self.mission, self.uav_id, decider,
@@ -154,8 +171,9 @@ class AgentNode(Node):
         self.state = AgentStatus.STATE_STARTING
         self.message = ''
         self.last_action = 255
-        self._images: dict[int, np.ndarray] = {}     # stamp ns -> validated likelihood, waiting for its pose
-        self._poses: dict[int, np.ndarray] = {}      # stamp ns -> validated position, waiting for its image
+        self._images: dict[int, tuple] = {}          # stamp ns -> (validated likelihood, digest), waiting for its pose
+        self._poses: dict[int, tuple] = {}           # stamp ns -> (validated position, digest), waiting for its image
+        self._attested: dict[int, bytes] = {}        # stamp ns -> this UAV's frame digests in the signed state
         self._last_measured_ns = -1
         self._step_stamp = None
         self._round_deadline = None
@@ -186,7 +204,10 @@ class AgentNode(Node):
         self._wall_ready = time.monotonic()
         policy = f' ({p["policy_path"] or "the shipped policy"})' if self.planner_name == 'coma' else ''
         self.get_logger().info(f'uav{self.uav_id}: planner {self.planner_name}{policy}, team of '
-                               f'{self.mission.n_agents}, budget {self.mission.budget}, {self.mode} mode')
+                               f'{self.mission.n_agents}, budget {self.mission.budget}, {self.mode} mode, '
+                               + ('team messages signed' if self.auth.enabled else 'UNAUTHENTICATED'))
+        if not self.auth.enabled:
+            self.get_logger().error(f'{UNAUTHENTICATED_WARNING} (pass -p team_key_file:=...)')
 
     # ---- inputs ---------------------------------------------------------------------------------
     def _rejected(self, rejection: Rejected):
@@ -216,7 +237,10 @@ class AgentNode(Node):
             return self._cycle_input(lambda now: self.cycle.on_image(stamp * 1e-9, image, now))
         if stamp <= self._last_measured_ns:
             return  # a resend of a measurement already taken
-        self._images[stamp] = image
+        digest = frame_digest(bytes(msg.data))
+        if not self._frame_attested(stamp, digest, 0, REJECTED_IMAGES, 'image'):
+            return
+        self._images[stamp] = (image, digest)
         self._trim(self._images, self._sim_stamp)
         self._try_measure(stamp)
 
@@ -238,9 +262,25 @@ class AgentNode(Node):
             return self._rejected(rejection)
         if stamp == self._last_measured_ns:
             return  # a resend of the measurement already taken
-        self._poses[stamp] = position
+        digest = frame_digest(pose_bytes(position))
+        if not self._frame_attested(stamp, digest, 1, REJECTED_POSES, 'pose'):
+            return
+        self._poses[stamp] = (position, digest)
         self._trim(self._poses, self._sim_stamp)
         self._try_measure(stamp)
+
+    def _frame_attested(self, stamp: int, digest: bytes, part: int, counter: str, kind: str) -> bool:
+        """Lock-step with a team key: False (counted) when the signed mission state of this stamp attests
+        another frame; True when it attests this one or is not here yet (checked again in _try_measure)."""
+        attested = self._attested.get(stamp)
+        if attested is None:
+            return True
+        if digest == attested[part * FRAME_DIGEST_BYTES:(part + 1) * FRAME_DIGEST_BYTES]:
+            return True
+        self.core.counts[counter] += 1
+        self._rejected(Rejected(counter, f'{kind} stamped {stamp} ns is not the frame the sim attests for this '
+                                         'step (an outside publisher): dropped'))
+        return False
 
     @guarded
     def on_camera_info(self, msg: CameraInfo):
@@ -250,11 +290,21 @@ class AgentNode(Node):
             self.get_logger().warning(f'camera_info says {msg.width}x{msg.height}, the mission camera is '
                                       f'{pixels}x{pixels}: images of that size will be rejected')
 
+    def _authentic(self, msg) -> bool:
+        """True when msg carries the team's tag (or no key is set); else counted, logged, False."""
+        problem = self.auth.problem(msg)
+        if problem:
+            self.core.counts[UNAUTHENTICATED] += 1
+            self._rejected(Rejected(UNAUTHENTICATED, f'{problem}: dropped'))
+        return not problem
+
     @guarded
     def on_packet(self, msg: CommsPacket):
         if self._done_or_failed():
             return
         self.handled['packets'] += 1
+        if not self._authentic(msg):
+            return
         try:
             packet = packet_from_msg(msg)
         except Rejected as rejection:
@@ -269,8 +319,19 @@ class AgentNode(Node):
 
     @guarded
     def on_mission_state(self, msg: MissionState):
+        if not self._authentic(msg):
+            return  # not the team's sim: never obeyed, and no proof that the sim is alive
         self._last_sim_wall = time.monotonic()
         self._sim_stamp = stamp_ns(msg.header.stamp)
+        frame = 2 * FRAME_DIGEST_BYTES
+        if self.auth.enabled and not self.drivers and len(msg.frame_digests) == frame * self.mission.n_agents:
+            if self._sim_stamp not in self._attested:
+                own = self.uav_id * frame
+                self._attested[self._sim_stamp] = bytes(msg.frame_digests[own:own + frame])
+                for old in sorted(self._attested)[:-4]:
+                    del self._attested[old]
+                if not self._done_or_failed():
+                    self._try_measure(self._sim_stamp)
         if self.uav_id in msg.failed_agents and self.state != AgentStatus.STATE_FAILED:
             self.state = AgentStatus.STATE_FAILED
             self.message = 'the mission marked this UAV failed (it missed a goal timeout)'
@@ -316,7 +377,7 @@ class AgentNode(Node):
         if out.packet is not None:
             stamp = time_msg(int(round((out.goal_stamp if out.goal_stamp is not None else self._now()) * 1e9)))
             self._step_stamp = stamp
-            self.comms_pub.publish(packet_msg(out.packet, stamp))
+            self.comms_pub.publish(self.auth.sign(packet_msg(out.packet, stamp)))
             self._own_patches.extend((out.packet.step, patch) for patch in out.packet.patches)
             self._decision_latencies.append(self.cycle.last_decision_latency_s)
             self._path.poses.append(pose_stamped(out.packet.position, stamp))
@@ -348,18 +409,26 @@ class AgentNode(Node):
     def _try_measure(self, stamp: int):
         if stamp not in self._images or stamp not in self._poses:
             return
+        if self.auth.enabled:
+            if stamp not in self._attested:
+                return  # the signed mission state of this step says which frames are the sim's
+            for buffer, part, counter, kind in ((self._images, 0, REJECTED_IMAGES, 'image'),
+                                                (self._poses, 1, REJECTED_POSES, 'pose')):
+                if not self._frame_attested(stamp, buffer[stamp][1], part, counter, kind):
+                    del buffer[stamp]  # the sim re-sends its own frame to a UAV that has not answered
+                    return
         if self.core.awaiting_round:  # a newer measurement while the round is open: decide on what we have
             self.get_logger().warning(f'new measurement before step {self.core.step} closed: deciding now')
             self.core.close_round(self.core.step)
             self._try_decide()
-        image, position = self._images.pop(stamp), self._poses.pop(stamp)
+        (image, _), (position, _) = self._images.pop(stamp), self._poses.pop(stamp)
         for buffer in (self._images, self._poses):
             for old in [s for s in buffer if s <= stamp]:
                 del buffer[old]
         self._last_measured_ns = stamp
         self._step_stamp = time_msg(stamp)
         packet = self.core.measure(position, image)
-        self.comms_pub.publish(packet_msg(packet, self._step_stamp))
+        self.comms_pub.publish(self.auth.sign(packet_msg(packet, self._step_stamp)))
         self._own_patches.extend((packet.step, patch) for patch in packet.patches)
         self.state = AgentStatus.STATE_PLANNING
         self._round_deadline = time.monotonic() + self.comms_wait_timeout
@@ -421,10 +490,19 @@ class AgentNode(Node):
     def _ready(self) -> bool:
         if self.goal_pub.get_subscription_count() < 1:
             return False
-        if self.wait_for_comms and (self.comms_pub.get_subscription_count() < 1
-                                    or self.comms_sub.get_publisher_count() < 1):
+        return not self.wait_for_comms or self._radio_matched()
+
+    def _radio_matched(self) -> bool:
+        """The radio node reads comms/out and writes comms/in, and our writer has matched every reader the
+        graph shows: a packet sent now reaches the radio (a volatile reader that matches later gets nothing)."""
+        readers = self.get_subscriptions_info_by_topic(self.comms_pub.topic_name)
+        writers = self.get_publishers_info_by_topic(self.comms_sub.topic_name)
+        if self.comms_pub.get_subscription_count() < max(len(readers), 1) or self.comms_sub.get_publisher_count() < 1:
             return False
-        return True
+        if not self.radio_node:
+            return True
+        names = lambda endpoints: {f'{e.node_namespace.rstrip("/")}/{e.node_name}' for e in endpoints}  # noqa: E731
+        return self.radio_node in names(readers) and self.radio_node in names(writers)
 
     def _finish(self, failed: bool = False):
         self._watch()  # a short mission may end between two periodic checks: the record must hold every alarm
@@ -453,6 +531,7 @@ class AgentNode(Node):
                      **pack_patches([p for _, p in self._own_patches], 'own_patch_'),
                      'decision_latency_s': np.asarray(self._decision_latencies, np.float64),
                      'publisher_alarms': np.int64(self.watch.alarms),
+                     'authenticated': np.bool_(self.auth.enabled),
                      'wall_s_mission': np.float64(time.monotonic() - self._wall_ready),
                      **{f'handled_{kind}': np.int64(count) for kind, count in self.handled.items()}}
             if self.cycle is not None:
@@ -475,12 +554,14 @@ class AgentNode(Node):
         msg = AgentStatus(uav_id=self.uav_id, state=self.state, mission_step=max(self.core.step, 0),
                           remaining_budget=max(self.core.remaining, 0), planner=self.planner_name,
                           last_action=self.last_action, map_entropy=float(self.core.mean_entropy_nats()),
-                          message=self.message[:200])
+                          publisher_alarms=int(self.watch.alarms),
+                          message=(self.message if self.auth.enabled else
+                                   f'{UNAUTHENTICATED_WARNING}; {self.message}')[:200])
         for name in COUNTERS:
             setattr(msg, name, int(self.core.counts[name]))
         msg.header.stamp = self._step_stamp or time_msg(0)
         msg.header.frame_id = 'map'
-        self.status_pub.publish(msg)
+        self.status_pub.publish(self.auth.sign(msg))
 
 
 def main(args=None):

@@ -8,7 +8,11 @@ same trajectory and a bit-identical belief map (tests/test_graph_parity.py). Ste
    header stamp) are validated, the pose is snapped to its lattice node, the image is fused into the
    belief right away, and the UAV's own radio packet for step t is built (`measure`);
 2. teammates' step-t packets arrive in any order, possibly duplicated or late: each one is
-   validated and buffered (`receive`), deduplicated by (sender, sequence);
+   validated and buffered (`receive`), deduplicated by (sender, sequence): a re-delivery counts as a
+   duplicate; a second, different packet under the same key is an alarm (`conflicting_packets`) and
+   neither is fused, so no impostor can make a genuine packet a "duplicate". A packet may be at most
+   `future_steps` = 1 ahead of the oldest undecided step (the sim steps once every live UAV answered, so
+   a genuine teammate is never further ahead); a patch's scale is bounded by what a measurement gives;
 3. the round closes: in the sim the comms relay sends a round-end marker for step t after it has
    handled every live UAV's step-t packet (forwarded, out of range or dropped) or after its own
    timeout; the relay publishes the marker on the same topic, through the same writer, after the
@@ -45,9 +49,18 @@ from .camera import CameraModel
 from .features import ACTOR_PLANES, PlanningGrid, actor_planes, map_channels
 from .lattice import ACTION_DELTAS, Lattice, action_mask, apply_action
 from .mission import MissionConfig
-from .packets import RELAY_SENDER_ID, TeamPacket, encode_patch, fuse_patches, patch_problem
+from .packets import (
+    RELAY_SENDER_ID,
+    TeamPacket,
+    encode_patch,
+    fuse_patches,
+    max_patch_scale,
+    packet_digest,
+    patch_problem,
+)
 from .planners import AgentView, LookaheadGains, make_planner
 from .rejections import (
+    CONFLICTING_PACKETS,
     COUNTERS,
     DUPLICATE_PACKETS,
     FUSED_PACKETS,
@@ -170,7 +183,7 @@ class OnboardAgent:
     """One UAV's per-step logic (module doc). Counters: `counts[name]` for name in COUNTERS."""
 
     def __init__(self, config: MissionConfig, agent_id: int, decider, *, lattice_tolerance: float = 0.5,
-                 max_patches: int = 4, future_steps: int = 2, fuse_on_arrival: bool = False):
+                 max_patches: int = 4, future_steps: int = 1, fuse_on_arrival: bool = False):
         if not 0 <= agent_id < config.n_agents:
             raise ValueError(f'uav_id {agent_id} is not in 0 .. n_agents - 1 = {config.n_agents - 1}')
         self.config = config
@@ -188,6 +201,7 @@ class OnboardAgent:
         max_side = float(self.camera.footprint_side(max(config.altitudes)))
         # Largest footprint in cells along one axis, plus rounding slack.
         self.max_patch_side = min(config.grid_size, int(math.ceil(max_side / config.cell_size)) + 2)
+        self.max_patch_scale = max_patch_scale(config.belief.logodds_clip)
         self.counts = {name: 0 for name in COUNTERS}
         self.last_rejection = ''
         self.step = -1                  # index of the latest measurement taken
@@ -196,12 +210,13 @@ class OnboardAgent:
         self.position: np.ndarray | None = None
         self.own_bounds = np.zeros(4, np.int64)
         self._decided = True            # the latest step's round has been fused (and decided)
-        self._pending: dict[int, dict[tuple[int, int], TeamPacket]] = {}
+        self._pending: dict[int, dict[tuple[int, int], tuple[TeamPacket, bytes]]] = {}
         self._closed_rounds: set[int] = set()
-        self._recent_keys: dict[int, set[tuple[int, int]]] = {}
+        self._recent_keys: dict[int, dict[tuple[int, int], bytes]] = {}   # step -> key -> digest, fused
+        self._conflicted: set[tuple[int, int]] = set()   # keys with two different packets: never fused
         self._last_increments: np.ndarray | None = None
         # Drivers mode (fuse_on_arrival): every (sender, sequence) fused so far, and each sender's latest packet.
-        self._seen_keys: set[tuple[int, int]] = set()
+        self._seen_keys: dict[tuple[int, int], bytes] = {}
         self._latest: dict[int, TeamPacket] = {}
         # History, index = step: node and map entropy after fusing the step; decisions per step.
         self.node_history: list[np.ndarray] = []
@@ -321,7 +336,7 @@ class OnboardAgent:
             self._reject(REJECTED_PACKETS, f'oversized packet from {packet.sender}: {len(packet.patches)} patches '
                                            f'(at most {self.max_patches})')
         for patch in packet.patches:
-            problem = patch_problem(patch, self.config.grid_size, self.max_patch_side)
+            problem = patch_problem(patch, self.config.grid_size, self.max_patch_side, self.max_patch_scale)
             if problem:
                 self._reject(REJECTED_PACKETS, f'{problem} (from {packet.sender})')
         position = np.asarray(packet.position, dtype=np.float64)
@@ -329,20 +344,36 @@ class OnboardAgent:
             snap_to_lattice(self.lattice, position, self.config.area_size, self.lattice_tolerance)
         except Rejected as rejection:
             self._reject(REJECTED_PACKETS, f'packet from {packet.sender}: sender {rejection}')
-        key = (packet.sender, packet.sequence)
+        key, digest = (packet.sender, packet.sequence), packet_digest(packet)
         if self.fuse_on_arrival:
-            return self._fuse_on_arrival(key, packet)
-        if key in self._pending.get(packet.step, {}) or any(key in keys for keys in self._recent_keys.values()):
-            self.counts[DUPLICATE_PACKETS] += 1
+            return self._fuse_on_arrival(key, digest, packet)
+        pending = self._pending.get(packet.step, {})
+        seen = pending[key][1] if key in pending else next(
+            (keys[key] for keys in self._recent_keys.values() if key in keys), None)
+        self._check_duplicate(key, digest, seen)
+        if seen is not None:
             return False
-        self._pending.setdefault(packet.step, {})[key] = packet
+        self._pending.setdefault(packet.step, {})[key] = (packet, digest)
         return True
 
-    def _fuse_on_arrival(self, key: tuple[int, int], packet: TeamPacket) -> bool:
-        if key in self._seen_keys:
+    def _check_duplicate(self, key: tuple[int, int], digest: bytes, seen: bytes | None):
+        """Count a re-delivery (same digest); a different packet under a key already seen, or under a key in
+        conflict, is an alarm: Rejected (conflicting_packets), and a buffered first copy is dropped too."""
+        if key in self._conflicted or (seen is not None and seen != digest):
+            for step_packets in self._pending.values():
+                step_packets.pop(key, None)
+            self._conflicted.add(key)
+            self._reject(CONFLICTING_PACKETS, f'ALARM: two different packets claim sender {key[0]} sequence '
+                                              f'{key[1]} (an impostor or a duplicate agent): neither is fused')
+        if seen is not None:
             self.counts[DUPLICATE_PACKETS] += 1
+
+    def _fuse_on_arrival(self, key: tuple[int, int], digest: bytes, packet: TeamPacket) -> bool:
+        seen = self._seen_keys.get(key)
+        self._check_duplicate(key, digest, seen)
+        if seen is not None:
             return False
-        self._seen_keys.add(key)
+        self._seen_keys[key] = digest
         fuse_patches(self.belief.stack, 0, packet.patches)
         self.counts[FUSED_PACKETS] += 1
         latest = self._latest.get(packet.sender)
@@ -368,11 +399,11 @@ class OnboardAgent:
         packets = self._pending.pop(self.step, {})
         heard: dict[int, TeamPacket] = {}
         for key in sorted(packets):
-            packet = packets[key]
+            packet = packets[key][0]
             fuse_patches(self.belief.stack, 0, packet.patches)
             self.counts[FUSED_PACKETS] += 1
             heard[packet.sender] = packet
-        self._recent_keys[self.step] = set(packets)
+        self._recent_keys[self.step] = {key: digest for key, (_, digest) in packets.items()}
         self._decided = True
         self.node_history.append(self.node.copy())
         self.entropy_history.append(self.mean_entropy_nats())

@@ -12,6 +12,7 @@ world skips building patches and feeds the same quantized increments to the same
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -73,8 +74,10 @@ def patch_update(patch: CellPatch) -> tuple[Footprints, np.ndarray]:
     return fp, patch.codes.astype(np.float32) * np.float32(patch.scale)
 
 
-def patch_problem(patch: CellPatch, grid_size: int, max_side: int | None = None) -> str:
-    """Why `patch` cannot be fused into a grid_size^2 map ('' when it can)."""
+def patch_problem(patch: CellPatch, grid_size: int, max_side: int | None = None,
+                  max_scale: float | None = None) -> str:
+    """Why `patch` cannot be fused into a grid_size^2 map ('' when it can). `max_scale`: the largest scale a
+    real measurement can have (`max_patch_scale`)."""
     rows, cols = patch.codes.shape
     if max_side is not None and (rows > max_side or cols > max_side):
         return f'oversized patch: {rows}x{cols} cells (a footprint has at most {max_side})'
@@ -82,7 +85,28 @@ def patch_problem(patch: CellPatch, grid_size: int, max_side: int | None = None)
         return f'patch at ({patch.row0}, {patch.col0}) size {rows}x{cols} leaves the {grid_size}x{grid_size} map'
     if not np.isfinite(patch.scale) or patch.scale < 0:
         return f'patch has scale {patch.scale}'
+    if max_scale is not None and patch.scale > max_scale:
+        return f'patch has scale {patch.scale:g}, a measurement gives at most {max_scale:g}'
     return ''
+
+
+def max_patch_scale(logodds_clip: float) -> float:
+    """The largest `CellPatch.scale` a measurement can produce: increments are clipped to +-logodds_clip
+    (camera.likelihood_to_logodds) and quantized to 127 codes (belief.quantize_increments)."""
+    return float(np.float32(logodds_clip) / np.float32(127.0)) * (1.0 + 1e-6)
+
+
+def packet_digest(packet: TeamPacket) -> bytes:
+    """A digest of everything a packet says, to tell a re-delivery (same digest) from a conflicting
+    second packet under the same (sender, sequence) (an impostor or a duplicate agent)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.asarray([packet.sender, packet.sequence, packet.step, packet.remaining], np.int64).tobytes())
+    h.update(np.asarray(packet.position, np.float64).tobytes())
+    for p in packet.patches:
+        h.update(np.asarray([p.row0, p.col0, *p.codes.shape], np.int64).tobytes())
+        h.update(np.float32(p.scale).tobytes())
+        h.update(np.ascontiguousarray(p.codes, np.int8).tobytes())
+    return h.digest()
 
 
 def fuse_patches(stack: BeliefStack, map_index: int, patches: Iterable[CellPatch]) -> int:

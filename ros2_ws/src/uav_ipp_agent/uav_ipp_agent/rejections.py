@@ -6,7 +6,10 @@ from __future__ import annotations
 
 REJECTED_IMAGES, REJECTED_POSES, REJECTED_PACKETS = 'rejected_images', 'rejected_poses', 'rejected_packets'
 FUSED_PACKETS, DUPLICATE_PACKETS = 'fused_packets', 'duplicate_packets'
-COUNTERS = (REJECTED_IMAGES, REJECTED_POSES, REJECTED_PACKETS, FUSED_PACKETS, DUPLICATE_PACKETS)
+# Alarms: a second, different packet under a (sender, sequence) already seen; a message without a valid team tag.
+CONFLICTING_PACKETS, UNAUTHENTICATED = 'conflicting_packets', 'unauthenticated_messages'
+COUNTERS = (REJECTED_IMAGES, REJECTED_POSES, REJECTED_PACKETS, FUSED_PACKETS, DUPLICATE_PACKETS, CONFLICTING_PACKETS,
+            UNAUTHENTICATED)
 
 
 class Rejected(ValueError):

@@ -75,14 +75,18 @@ def time_msg(ns: int) -> Time:
 
 # ---- camera and poses -----------------------------------------------------------------------------
 
+def image_bytes(likelihood: np.ndarray) -> bytes:
+    """The data of the Image `image_msg` makes of a likelihood (what the lock-step sim attests)."""
+    return np.ascontiguousarray(likelihood, dtype='<f4').tobytes()
+
+
 def image_msg(likelihood: np.ndarray, stamp: Time, frame_id: str) -> Image:
     """A (P, P) likelihood image as sensor_msgs/Image 32FC1 (module doc)."""
-    data = np.ascontiguousarray(likelihood, dtype='<f4')
-    msg = Image(height=data.shape[0], width=data.shape[1], encoding=IMAGE_ENCODING, is_bigendian=0,
-                step=4 * data.shape[1])
+    rows, cols = np.shape(likelihood)
+    msg = Image(height=rows, width=cols, encoding=IMAGE_ENCODING, is_bigendian=0, step=4 * cols)
     msg.header.stamp = stamp
     msg.header.frame_id = frame_id
-    msg.data = data.tobytes()
+    msg.data = image_bytes(likelihood)
     return msg
 
 

@@ -29,5 +29,14 @@ uint32 rejected_packets
 # Teammate packets fused, and duplicates ignored, since start.
 uint32 fused_packets
 uint32 duplicate_packets
+# Second, different packets under a (sender, sequence) already taken: an impostor or a duplicate agent
+# (alarm; never fused, never first-wins).
+uint32 conflicting_packets
+# Messages dropped for a missing or wrong team tag (CommsPacket, MissionState), and second publishers
+# seen on topics that must have one (uav_ipp_agent.graph_watch).
+uint32 unauthenticated_messages
+uint32 publisher_alarms
 # Human-readable detail (reason for FAILED, last rejection).
 string message
+# HMAC-SHA256 of the message under the team key (uav_ipp_agent.team_auth); empty when unsigned.
+uint8[] auth_tag

@@ -1,5 +1,7 @@
 # What one UAV sends its teammates each step (topic comms/out, forwarded to comms/in of UAVs in range).
-# Receivers deduplicate by (sender_id, sequence): a packet fused twice counts once.
+# Receivers deduplicate by (sender_id, sequence): a re-delivery counts once; a second, different packet
+# under the same key is an alarm and neither is fused (uav_ipp_agent.onboard). With a team key every
+# packet carries its sender's tag (auth_tag) and receivers and the relay drop any other.
 
 # stamp: time the packet was created (sim time under /clock); frame_id: "map".
 std_msgs/Header header
@@ -15,3 +17,5 @@ geometry_msgs/Pose sender_pose
 uint16 remaining_budget
 # The sender's own measurements since its previous packet (normally exactly one footprint).
 MeasurementPatch[] patches
+# HMAC-SHA256 of the message under the team key (uav_ipp_agent.team_auth); empty when unsigned.
+uint8[] auth_tag

@@ -20,3 +20,10 @@ uint16[] remaining_budget
 # Mission seed and scenario name, so a recording identifies its mission.
 uint64 seed
 string scenario
+# Lock-step sim only: per UAV index (n_agents x 32 bytes), the first 16 bytes of the SHA-256 of the step's
+# image data, then of its pose (x, y, z as float64 little-endian) (uav_ipp_agent.team_auth.frame_digest).
+# Signed with the state, it lets an agent tell the sim's frames from an outside publisher's. Empty: no
+# attestation (drivers mode, real drivers).
+uint8[] frame_digests
+# HMAC-SHA256 of the message under the team key (uav_ipp_agent.team_auth); empty when unsigned.
+uint8[] auth_tag

@@ -18,6 +18,10 @@ counted. Counters and packet sizes are written to record_path (JSON) when the mi
 With `mode:=drivers` (the sim in drivers mode, where UAVs are at different steps at any moment) there
 are no rounds and no markers: every packet is forwarded as it arrives, to the live teammates in range of
 the latest /ground_truth/poses (one link-failure draw per packet), with the same drop and latency.
+
+Team key (`team_key_file`, uav_ipp_agent.team_auth): the relay forwards only packets that carry the team's
+tag and whose sender matches their topic, counts the others (`unauthenticated`), signs its markers, and
+follows only a signed /mission/state: an outside node can neither inject packets nor close rounds.
 """
 from __future__ import annotations
 
@@ -42,6 +46,7 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
+from uav_ipp_agent.team_auth import TeamAuth, TeamKeyError
 
 from .comms_model import CommsModel
 from .world import mission_rngs, relay_drop_rng
@@ -57,6 +62,7 @@ PARAMETERS = (
     ('mode', 'lockstep', 'lockstep: per-step rounds closed by a marker | drivers: forward every packet at once'),
     ('sim_timeout', 10.0, 's (wall) without /mission/state, once a sim was seen, before the relay writes its '
                           'record and exits (code 3)'),
+    ('team_key_file', '', "team key (hex): forward only signed packets, sign the markers; '' = unauthenticated"),
 )
 
 
@@ -102,7 +108,15 @@ class CommsRelayNode(Node):
         self.queue: list[tuple[float, int, int, object]] = []   # (due, order, receiver, msg or bytes)
         self._order = 0
         self.counts = {'received': 0, 'forwarded': 0, 'markers': 0, 'out_of_range': 0, 'dropped': 0,
-                       'late': 0, 'not_live': 0, 'spoofed': 0, 'malformed': 0, 'rounds': 0, 'rounds_timed_out': 0}
+                       'late': 0, 'not_live': 0, 'spoofed': 0, 'malformed': 0, 'unauthenticated': 0, 'rounds': 0,
+                       'rounds_timed_out': 0}
+        try:
+            self.auth = TeamAuth.from_file(p['team_key_file'])
+        except TeamKeyError as error:
+            raise MissionConfigError(str(error)) from error
+        if not self.auth.enabled:
+            self.get_logger().error('UNAUTHENTICATED: no team_key_file, the relay forwards forged packets and '
+                                    'obeys forged mission state (pass -p team_key_file:=...)')
         self.packet_bytes: list[int] = []
         self.step_bytes: dict[int, int] = {}
         self.record_written = False
@@ -120,7 +134,17 @@ class CommsRelayNode(Node):
                                f'latency {self.latency:g} s')
 
     # ---- inputs ---------------------------------------------------------------------------------
+    def _authentic(self, topic: str, msg) -> bool:
+        problem = self.auth.problem(msg)
+        if problem:
+            self.counts['unauthenticated'] += 1
+            if self.counts['unauthenticated'] <= 10 or self.counts['unauthenticated'] % 100 == 0:
+                self.get_logger().warning(f'{topic}: {problem}: dropped ({self.counts["unauthenticated"]} so far)')
+        return not problem
+
     def on_state(self, msg: MissionState):
+        if not self._authentic('/mission/state', msg):
+            return
         self.latest_state = msg
         self._last_sim_wall = time.monotonic()
         if msg.phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED):
@@ -152,6 +176,8 @@ class CommsRelayNode(Node):
         except Exception as error:  # undecodable bytes: count and drop
             self.counts['malformed'] += 1
             self.get_logger().warning(f'undecodable packet on /uav{topic_sender}/comms/out: {error}')
+            return
+        if not self._authentic(f'/uav{topic_sender}/comms/out', msg):
             return
         if msg.sender_id != topic_sender:
             self.counts['spoofed'] += 1
@@ -250,7 +276,7 @@ class CommsRelayNode(Node):
                         due = max(now, arrival + self.latency)
                         last_due[receiver] = max(last_due[receiver], due)
                         self._enqueue(due, receiver, data)
-        marker = marker_msg(rnd.step, time_msg(rnd.stamp))
+        marker = self.auth.sign(marker_msg(rnd.step, time_msg(rnd.stamp)))
         for receiver in live:
             self._enqueue(last_due[receiver], receiver, marker)
         self._deliver()
@@ -300,7 +326,8 @@ class CommsRelayNode(Node):
         if not self.record_path:
             return
         sizes = np.asarray(self.packet_bytes, dtype=np.float64)
-        record = {'counts': self.counts, 'publisher_alarms': self.watch.alarms, 'drop_probability': self.drop_probability, 'latency_s': self.latency,
+        record = {'counts': self.counts, 'publisher_alarms': self.watch.alarms, 'authenticated': self.auth.enabled,
+                  'drop_probability': self.drop_probability, 'latency_s': self.latency,
                   'packet_bytes_mean': float(sizes.mean()) if sizes.size else 0.0,
                   'packet_bytes_max': int(sizes.max()) if sizes.size else 0,
                   'bytes_per_step': {str(k): v for k, v in sorted(self.step_bytes.items())},

@@ -6,7 +6,8 @@
      /uavN/camera/image_raw (sensor_msgs/Image 57x57 32FC1, per-pixel likelihood that the target is
      present, 0.5 = no information; see uav_ipp_agent.ros_messages), all stamped with the step time;
   2. wait for /uavN/goal_pose of every live UAV, stamped with the step time (camera and pose are re-sent
-     every resend_period to UAVs that have not answered, in case a best-effort reader lost them). The
+     every resend_period to UAVs that have not answered -- or, after the last step, not reported DONE --
+     in case a reader lost them or dropped them for an unattested frame with the same stamp). The
      first goal for the step that is a neighbouring lattice node (or the UAV's own node: hold) is the
      move; later goals for the step are counted (`duplicate_goals`) and ignored; a goal in another frame,
      with another stamp, with non-finite values or when no step waits for one is counted (`rejected_goals`)
@@ -33,6 +34,13 @@ Both modes: TF per REP 105 (`map` -> `uavN/base_link` on /tf with every pose; `u
 once every agent reports ready (status WAITING) and, with wait_for_relay, the comms relay is up; agents
 not ready within startup_timeout start as failed. Also published (reliable + transient-local):
 /ground_truth/map (truth in percent: 0 or 100) and /ground_truth/interest (interest weight in percent).
+
+Team key (`team_key_file`, uav_ipp_agent.team_auth): the sim signs every MissionState and takes an
+AgentStatus only with its agent's tag (others are counted in `unauthenticated_messages` and ignored). In
+lock-step mode a goal is then flown only once the agent's signed status for the step (state FLYING,
+mission_step = the step) names the same action: a well-formed goal from anyone else, even one that arrives
+first, is counted in `rejected_goals` and never moves the UAV; and every RUNNING state carries the digests
+of the step's images and poses (`frame_digests`), so agents measure only the sim's frames.
 """
 from __future__ import annotations
 
@@ -61,6 +69,7 @@ from uav_ipp_agent.ros_messages import (
     camera_info_msg,
     declare_mission,
     declare_parameters,
+    image_bytes,
     image_msg,
     occupancy_grid,
     pose,
@@ -69,6 +78,7 @@ from uav_ipp_agent.ros_messages import (
     stamp_ns,
     time_msg,
 )
+from uav_ipp_agent.team_auth import FRAME_DIGEST_BYTES, TeamAuth, TeamKeyError, frame_digest, pose_bytes
 
 from .driver_world import DriverConfig, DriverWorld
 from .kinematics import KinematicLimits
@@ -98,6 +108,8 @@ PARAMETERS = (
     ('max_goal_age', 2.0, 'drivers: s (sim) a goal_pose stamp may be older than now (or newer: 0.5 s)'),
     ('agent_timeout', 5.0, 'drivers: s (wall) without an agent status before its UAV is marked failed'),
     ('mission_timeout', 900.0, 'drivers: s (sim) after which the mission ends whatever the agents do'),
+    ('team_key_file', '', "team key (hex) to sign the mission state and check agent statuses (and, lockstep, "
+                          "confirm goals); '' = unauthenticated"),
 )
 MODES = ('lockstep', 'drivers')
 
@@ -148,7 +160,15 @@ class SimNodeBase(Node):
         self.done = np.zeros(n, bool)
         self.rejected_goals = np.zeros(n, np.int64)
         self.duplicate_goals = np.zeros(n, np.int64)
+        self.unauthenticated = 0
         self._log_time: dict[str, float] = {}
+        try:
+            self.auth = TeamAuth.from_file(p['team_key_file'])
+        except TeamKeyError as error:
+            raise MissionConfigError(str(error)) from error
+        if not self.auth.enabled:
+            self.get_logger().error('UNAUTHENTICATED: no team_key_file, any node on the domain can forge agent '
+                                    'statuses and goals (pass -p team_key_file:=...)')
 
     def _create_interfaces(self, sensor_qos, truth, interest):
         n = self.mission.n_agents
@@ -176,6 +196,14 @@ class SimNodeBase(Node):
         self.tf_static_pub.publish(TFMessage(transforms=[
             transform(base_link(i), camera_frame(i), time_msg(0), (0.0, 0.0, 0.0), CAMERA_IN_BASE_LINK)
             for i in range(n)]))
+
+    def _authentic(self, i: int, msg) -> bool:
+        """True when an agent status carries the team's tag (or no key is set); else counted and logged."""
+        problem = self.auth.problem(msg)
+        if problem:
+            self.unauthenticated += 1
+            self._warn(f'auth{i}', f'uav{i}/status: {problem}: ignored ({self.unauthenticated} so far)')
+        return not problem
 
     def _warn(self, key: str, text: str):
         """A warning at most once per second per key (every case is counted)."""
@@ -244,6 +272,8 @@ class SimNodeBase(Node):
             return
         record.update(rejected_goals=self.rejected_goals, duplicate_goals=self.duplicate_goals,
                       publisher_alarms=np.int64(self.watch.alarms),
+                      unauthenticated_messages=np.int64(self.unauthenticated),
+                      authenticated=np.bool_(self.auth.enabled),
                       wall_node_start=np.float64(self.node_start_wall), wall_start=np.float64(self.wall_start),
                       wall_end=np.float64(self.wall_end), phase=np.str_(self.phase),
                       area_size=np.float64(self.mission.area_size))
@@ -269,9 +299,12 @@ class SimNode(SimNodeBase):
         self.world = World(self.mission)
         n = self.mission.n_agents
         self.goals: dict[int, int] = {}
+        self.candidates: dict[int, list[int]] = {}  # team key: actions of this step's valid goals, per UAV
+        self.confirmed: dict[int, int] = {}         # team key: the action the agent's signed status names
         self.off_lattice: dict[int, float] = {}    # uav -> monotonic time of its first off-lattice goal this step
         self.invalid_goals = np.zeros(n, np.int64)
         self.images: dict[int, np.ndarray] = {}
+        self.frame_digests = b''                   # the step's attestation, in every RUNNING mission state
         self.latencies: list[float] = []
         self.step_published = self.last_resend = 0.0
         self._create_interfaces(qos.SENSOR_RELIABLE, self.world.truth, self.world.interest)
@@ -290,10 +323,11 @@ class SimNode(SimNodeBase):
         msg = MissionState(phase=phase, step=self.world.step, n_agents=self.mission.n_agents,
                            live_agents=self.world.live_agents, failed_agents=self.world.failed_agents,
                            remaining_budget=[max(int(r), 0) for r in self.world.remaining],
-                           seed=self.mission.seed, scenario=self.world.scenario)
+                           seed=self.mission.seed, scenario=self.world.scenario,
+                           frame_digests=list(self.frame_digests) if phase == MissionState.PHASE_RUNNING else [])
         msg.header.stamp = self.stamp
         msg.header.frame_id = 'map'
-        self.state_pub.publish(msg)
+        self.state_pub.publish(self.auth.sign(msg))
 
     def _heartbeat(self):
         """The current state again every second, so agents and relay can tell a slow step, or a slow start
@@ -305,8 +339,14 @@ class SimNode(SimNodeBase):
 
     # ---- callbacks ------------------------------------------------------------------------------
     def on_status(self, i: int, msg: AgentStatus):
+        if not self._authentic(i, msg):
+            return
         if msg.state == AgentStatus.STATE_WAITING:
             self.ready[i] = True
+        if (self.auth.enabled and self.phase == RUNNING and msg.state == AgentStatus.STATE_FLYING
+                and msg.mission_step == self.world.step):
+            self.confirmed[i] = int(msg.last_action)
+            self._take_confirmed(i)
         if msg.state == AgentStatus.STATE_DONE and msg.mission_step == self.mission.budget:
             self.done[i] = True
             if self.phase == FINISHING:
@@ -330,9 +370,30 @@ class SimNode(SimNodeBase):
             return
         action = self.world.action_to(i, goal)
         if action == HOLD and not np.allclose(goal, self.world.positions()[i], atol=1e-3):
+            if self.auth.enabled:  # the agent's own goals are lattice nodes: not its goal
+                self.rejected_goals[i] += 1
+                return
             # off-lattice: not consumed yet; a valid goal for this step may still come (goal_grace)
             self.off_lattice.setdefault(i, time.monotonic())
             return
+        if self.auth.enabled:
+            self.candidates.setdefault(i, []).append(action)
+            self._take_confirmed(i)
+            return
+        self._take_goal(i, action)
+
+    def _take_confirmed(self, i: int):
+        """With a team key: fly the step's goal that the agent's signed status names; every other goal of the
+        step is counted as rejected (someone else's). Waits while either is missing."""
+        action = self.confirmed.get(i)
+        candidates = self.candidates.get(i, [])
+        if i in self.goals or action is None or action not in candidates:
+            return
+        self.rejected_goals[i] += len(candidates) - 1
+        if len(candidates) > 1:
+            self._warn(f'goal{i}', f'uav{i}: {len(candidates) - 1} goal(s) for step {self.world.step} that its '
+                                   'agent did not send: ignored')
+        self.candidates[i] = []
         self._take_goal(i, action)
 
     def _take_goal(self, i: int, action: int):
@@ -374,7 +435,13 @@ class SimNode(SimNodeBase):
                 for i in unanswered:
                     self._publish_measurement(i)
                 self.last_resend = now
-        elif self.phase == FINISHING and now - self.step_published > self.goal_timeout:
+        elif self.phase == FINISHING and now - self.step_published <= self.goal_timeout:
+            if now - self.last_resend > self.resend_period:  # the last frame must not be lost either
+                for i in self.world.live_agents:
+                    if not self.done[i]:
+                        self._publish_measurement(i)
+                self.last_resend = now
+        elif self.phase == FINISHING:
             late = [i for i in self.world.live_agents if not self.done[i]]
             self.get_logger().error(f'UAVs {late} did not report DONE within {self.goal_timeout:g} s: marked '
                                     'failed (their last measurement may be lost)')
@@ -394,6 +461,10 @@ class SimNode(SimNodeBase):
 
     def _publish_step(self):
         self.images = self.world.measure()
+        positions = self.world.positions()
+        self.frame_digests = b''.join(  # a failed UAV gets no frame: zeros
+            frame_digest(image_bytes(self.images[i])) + frame_digest(pose_bytes(positions[i])) if i in self.images
+            else bytes(2 * FRAME_DIGEST_BYTES) for i in range(self.mission.n_agents))
         stamp = self.stamp
         self.clock_pub.publish(Clock(clock=stamp))
         self.publish_state(MissionState.PHASE_RUNNING)
@@ -401,6 +472,8 @@ class SimNode(SimNodeBase):
         self.publish_tf(self.world.positions(), stamp, range(self.mission.n_agents))
         self.goals = {}
         self.off_lattice = {}
+        self.candidates = {}
+        self.confirmed = {}
         self.step_published = self.last_resend = time.monotonic()
         for i in self.world.live_agents:
             self._publish_measurement(i)
@@ -496,10 +569,12 @@ class DriversSimNode(SimNodeBase):
                            seed=self.mission.seed, scenario=self.sim.world.scenario)
         msg.header.stamp = time_msg(int(round(self.sim.time * 1e9)))
         msg.header.frame_id = 'map'
-        self.state_pub.publish(msg)
+        self.state_pub.publish(self.auth.sign(msg))
 
     # ---- callbacks ------------------------------------------------------------------------------
     def on_status(self, i: int, msg: AgentStatus):
+        if not self._authentic(i, msg):
+            return
         self.last_status[i] = time.monotonic()
         if msg.state == AgentStatus.STATE_WAITING:
             self.ready[i] = True

@@ -39,6 +39,7 @@ from ament_index_python.packages import get_package_prefix, get_package_share_di
 
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfig, MissionConfigError, apply_overrides, load_mission
+from uav_ipp_agent.team_auth import TeamKeyError, create_key_file, load_key
 
 DOMAIN_LEASE_DIR = pathlib.Path(tempfile.gettempdir()) / 'uav-ipp-ros-domains'
 
@@ -93,6 +94,7 @@ class GraphOptions:
     mode: str = 'lockstep'        # lockstep | drivers (sim_node streams like real drivers; docs/drivers.md)
     real_time_factor: float = 4.0  # drivers mode: sim seconds per wall second
     sim_timeout: float = 10.0     # agents and relay end (records written) after this long without the sim
+    team_key_file: str = ''       # the key file every node signs and checks with, '' = none (resolved by team_key())
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,8 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
     if out:
         sim['record_path'] = os.path.join(out, 'mission_record.npz')
         relay['record_path'] = os.path.join(out, 'comms.json')
+    if options.team_key_file:
+        sim['team_key_file'] = relay['team_key_file'] = options.team_key_file
     specs = [NodeSpec('sim', 'uav_ipp_sim', 'sim_node', 'sim', '', sim),
              NodeSpec('comms_relay', 'uav_ipp_sim', 'comms_relay', 'comms_relay', '', relay)]
     for i in range(config.n_agents):
@@ -136,6 +140,8 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
             agent['max_stamp_age'] = max(1.0, float(options.real_time_factor))
         if options.policy_path:
             agent['policy_path'] = options.policy_path
+        if options.team_key_file:
+            agent['team_key_file'] = options.team_key_file
         if options.encoder_path:
             agent['encoder_path'] = options.encoder_path
         if out:
@@ -148,7 +154,25 @@ def mission_graph(config: MissionConfig, options: GraphOptions) -> list[NodeSpec
 # defaults as the `mission` launcher ('mission' is the YAML; empty means the shipped one).
 LAUNCH_ARGUMENTS = ('mission', 'planner', 'policy_path', 'encoder_path', 'drop_probability', 'latency',
                     'goal_timeout', 'round_timeout', 'comms_wait_timeout', 'startup_timeout', 'min_step_period',
-                    'output_dir', 'mode', 'real_time_factor', 'sim_timeout')
+                    'output_dir', 'mode', 'real_time_factor', 'sim_timeout', 'team_key_file')
+
+NO_TEAM_KEY = 'none'   # team_key_file value (launch argument, --team-key) for an explicitly unauthenticated graph
+
+
+def team_key(requested: str, folder: str) -> str:
+    """The team key file a graph runs with: `requested` when it names one (checked), a fresh key written to
+    `folder`/team.key when it is '' (the default: every run is authenticated with its own key), '' for
+    NO_TEAM_KEY. MissionConfigError when the named file is not a usable key."""
+    if requested == NO_TEAM_KEY:
+        return ''
+    if requested:
+        try:
+            load_key(requested)
+        except TeamKeyError as error:
+            raise MissionConfigError(str(error)) from None
+        return os.path.abspath(requested)
+    os.makedirs(folder, exist_ok=True)
+    return create_key_file(os.path.join(folder, 'team.key'))
 
 
 def launch_argument_defaults() -> dict[str, str]:
@@ -184,9 +208,16 @@ def _ros_value(value) -> str:
     return str(value)
 
 
+def enclave(label: str) -> str:
+    """The SROS2 enclave of a graph process (scripts/sros2_keystore.sh makes one per label); ROS uses it only
+    with ROS_SECURITY_ENABLE=true, on a full install (docs/security.md)."""
+    return f'/uav_ipp/{label}'
+
+
 def node_command(spec: NodeSpec, mission_file: str) -> list[str]:
     """The command line of one node process."""
-    command = [str(executable_path(spec.package, spec.executable)), '--ros-args', '-r', f'__node:={spec.node_name}']
+    command = [str(executable_path(spec.package, spec.executable)), '--ros-args', '--enclave', enclave(spec.label),
+               '-r', f'__node:={spec.node_name}']
     if spec.namespace:
         command += ['-r', f'__ns:={spec.namespace}']
     command += ['--params-file', mission_file]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import pathlib
 import sys
@@ -23,6 +24,7 @@ from uav_ipp_train.bringup.launcher import (
     mission_graph,
     prepare_mission,
     team_fits,
+    team_key,
 )
 
 
@@ -83,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
     parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
     parser.add_argument('--force', action='store_true', help='start a team larger than the free memory holds')
+    parser.add_argument('--team-key', default='', metavar='FILE|none',
+                        help='team key file every node signs and checks team messages with (default: a fresh key '
+                             'in the run folder, team.key); "none" runs unauthenticated, which every node reports')
     return parser
 
 
@@ -135,10 +140,16 @@ def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> i
     run_mission_file = run_dir / 'mission.yaml'
     with atomic_write(run_mission_file, 'w') as f:
         yaml.safe_dump(ros_parameters, f, sort_keys=False)
-    options = graph_options(args, str(run_dir))
+    try:
+        key_file = team_key(args.team_key, str(run_dir))
+    except MissionConfigError as error:
+        print(f'mission: {error}', file=sys.stderr)
+        return 2
+    options = dataclasses.replace(graph_options(args, str(run_dir)), team_key_file=key_file)
     launcher = MissionLauncher(run_dir, str(run_mission_file), mission_graph(config, options), domain_id, args.record)
     print(f'mission: {config.n_agents} UAVs, seed {config.seed}, scenario {config.scenario.name}, planner '
-          f'{args.planner}, budget {config.budget}, {args.mode} mode; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}', flush=True)
+          f'{args.planner}, budget {config.budget}, {args.mode} mode; ROS_DOMAIN_ID={domain_id}; run folder {run_dir}; '
+          + (f'team key {key_file}' if key_file else 'UNAUTHENTICATED (--team-key none)'), flush=True)
     code = None
     try:
         launcher.start()

@@ -26,7 +26,7 @@ from uav_ipp_agent.packets import fuse_patches, unpack_patches
 from uav_ipp_sim.metrics import mission_metrics
 
 AGENT_COUNTERS = ('rejected_images', 'rejected_poses', 'rejected_packets', 'fused_packets', 'duplicate_packets',
-                  'publisher_alarms')
+                  'conflicting_packets', 'unauthenticated_messages', 'publisher_alarms', 'authenticated')
 
 
 def _load_npz(path: pathlib.Path) -> dict:
@@ -105,7 +105,7 @@ def summarize(run: dict) -> dict:
         own_seen = record['logodds'] != 0.0
         agents[f'uav{uav}'] = {**mission_metrics(record['logodds'], truth, interest, own_seen),
                                'steps': int(record['steps']),
-                               **{name: int(record[name]) for name in AGENT_COUNTERS if name in record}}
+                               **{name: record[name].item() for name in AGENT_COUNTERS if name in record}}
     times = run['processes'].get('times', {})
     timing = {'mission_s': float(m['wall_end'] - m['wall_start'])}
     if 'spawn' in times:
@@ -121,6 +121,8 @@ def summarize(run: dict) -> dict:
                     'budget': int(m['budget']), 'steps': int(m['steps']), 'phase': str(m['phase']),
                     'failed_agents': m['failed_agents'].tolist(), 'invalid_goals': m['invalid_goals'].tolist(),
                     'publisher_alarms': int(m.get('publisher_alarms', 0)),
+                    'authenticated': bool(m.get('authenticated', False)),
+                    'unauthenticated_messages': int(m.get('unauthenticated_messages', 0)),
                     'rejected_goals': [int(v) for v in m.get('rejected_goals', [])]},
         'global': mission_metrics(m['global_logodds'], truth, interest, seen),
         'agents': agents,
