@@ -63,3 +63,33 @@ def test_a_team_larger_than_the_free_memory_is_refused_before_anything_starts(ca
     assert 'MiB' in team_fits(10 ** 6)
     assert mission_cli.main(['--set', 'n_agents=300', '--run-dir', '/nonexistent/never-created']) == 2
     assert 'n_agents' in capsys.readouterr().err and not pathlib.Path('/nonexistent/never-created').exists()
+
+
+def test_sigint_to_the_launcher_stops_every_child_within_seconds_and_keeps_the_records(tmp_path, ros_env):
+    """Ctrl-C on a running mission: each node gets SIGINT and ends by itself (no SIGTERM / SIGKILL needed), the
+    agents write their records first (complete False), and nothing is left running."""
+    import signal as signals
+    run_dir = tmp_path / 'run'
+    mission = start_mission(run_dir, ros_env, ['seed=2', 'n_agents=2', 'budget=30'], '--min-step-period', '0.5',
+                            '--no-report')
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not list((run_dir / 'logs').glob('sim.log')):
+            time.sleep(0.2)
+        while time.monotonic() < deadline and 'starting' not in (run_dir / 'logs' / 'sim.log').read_text():
+            time.sleep(0.2)
+        time.sleep(2.0)                                         # a few steps into the mission
+        mission.send_signal(signals.SIGINT)
+        sent = time.monotonic()
+        output, _ = mission.communicate(timeout=30)
+        stopped_in = time.monotonic() - sent
+    finally:
+        if mission.poll() is None:
+            mission.kill()
+    assert stopped_in < 10, (stopped_in, output)
+    assert 'ignored SIGINT' not in output and 'interrupted' in output, output
+    processes = json.loads((run_dir / 'processes.json').read_text())['processes']
+    assert all(info['exit_code'] is not None for info in processes.values()), processes
+    for uav in (0, 1):
+        with np.load(run_dir / 'agents' / f'uav{uav}.npz') as record:
+            assert not bool(record['complete']) and 1 <= int(record['steps']) < 30

@@ -38,6 +38,7 @@ setup(
             'collector = uav_ipp_train.data.collector_node:main',
             # bringup/
             'mission = uav_ipp_train.bringup.mission_cli:main',
+            'sros2_policy = uav_ipp_train.bringup.sros2_policy_cli:main',
         ],
     },
 )

@@ -336,10 +336,9 @@ class MissionLauncher:
                     log = self.run_dir / 'logs' / f'{label}.log'
                     print(f'mission: {label} exited early with code {process.returncode} (log: {log})',
                           file=sys.stderr)
+                    if process.returncode != 0:
+                        print(f'mission: {label}: {self.last_error_line(label)}', file=sys.stderr)
                     if process.returncode == 2:
-                        self._logs[list(self.processes).index(label)].flush()
-                        lines = [line for line in log.read_text().splitlines() if line.strip()]
-                        print(f'mission: {label}: {lines[-1] if lines else "refused to start"}', file=sys.stderr)
                         return None
             agents = [p for label, p in self.processes.items() if label.startswith('uav')]
             if code is None and agents and all(p.poll() is not None for p in agents):
