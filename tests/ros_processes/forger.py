@@ -71,7 +71,7 @@ def main() -> int:
             latest['msg'] = m
         latest['over'] = m.phase == MissionState.PHASE_FINISHED   # (ABORTED is what it forges itself)
 
-    node.create_subscription(MissionState, '/mission/state', on_state, qos.LATCHED)
+    node.create_subscription(MissionState, '/mission/state', on_state, qos.STATE_IN)
     truth = {}   # stamp ns -> (n, 3) true positions, from the sim's ground truth
     node.create_subscription(PoseArray, '/ground_truth/poses', lambda m: truth.__setitem__(
         stamp_ns(m.header.stamp), np.array([position_of(p) for p in m.poses])), qos.LATCHED)

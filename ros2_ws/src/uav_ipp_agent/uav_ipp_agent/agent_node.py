@@ -190,7 +190,7 @@ class AgentNode(Node):
         self.create_subscription(CameraInfo, 'camera/camera_info', self.on_camera_info, qos.SENSOR)
         self.create_subscription(PoseStamped, 'pose', self.on_pose, qos.SENSOR)
         self.comms_sub = self.create_subscription(CommsPacket, 'comms/in', self.on_packet, qos.COMMS)
-        self.create_subscription(MissionState, '/mission/state', self.on_mission_state, qos.LATCHED)
+        self.create_subscription(MissionState, '/mission/state', self.on_mission_state, qos.STATE_IN)
         self.create_timer(0.05, self.on_tick, clock=WALL_CLOCK)
         self.create_timer(float(p['status_period']), self.publish_status, clock=WALL_CLOCK)
         own = f'/uav{self.uav_id}'

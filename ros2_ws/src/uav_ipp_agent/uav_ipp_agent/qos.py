@@ -18,6 +18,9 @@ This and the `*_node.py` modules are the only places in the packages that import
 | LATCHED          | maps, paths, status, mission state, ground truth: late joiners    |
 |                  | get the last message                                             |
 | STATUS_WATCH     | subscriptions that must see every status change, not only the last |
+| STATE_IN         | /mission/state readers that obey it (agents, relay): a deep queue, |
+|                  | so a burst of forged states cannot push the sim's signed one out  |
+|                  | before it is read (a reader keeps one history for all writers)   |
 | CLOCK            | /clock                                                           |
 | TRANSITIONS      | /train/transitions (a whole team step arrives at once)            |
 | TF, TF_STATIC    | /tf and /tf_static, as tf2_ros broadcasters offer them            |
@@ -45,6 +48,7 @@ COMMS = _reliable(100)
 COMMS_OUT = _reliable(100, latched=True)
 LATCHED = _reliable(1, latched=True)
 STATUS_WATCH = _reliable(10, latched=True)
+STATE_IN = _reliable(200, latched=True)
 CLOCK = _reliable(10)
 TRANSITIONS = _reliable(1000)
 TF = _reliable(100)

@@ -124,7 +124,7 @@ class CommsRelayNode(Node):
         for i in range(n):
             self.create_subscription(CommsPacket, f'uav{i}/comms/out', lambda data, i=i: self.on_packet(i, data),
                                      qos.COMMS, raw=True)
-        self.create_subscription(MissionState, 'mission/state', self.on_state, qos.LATCHED)
+        self.create_subscription(MissionState, 'mission/state', self.on_state, qos.STATE_IN)
         self.create_subscription(PoseArray, 'ground_truth/poses', self.on_poses, qos.LATCHED)
         self.create_timer(0.02, self.on_tick, clock=WALL_CLOCK)
         self.watch = PublisherWatch(self, [f'/uav{i}/comms/out' for i in range(n)])
