@@ -4,8 +4,11 @@
   ``default`` preset's batch (15 missions per cycle, 4 UAVs, 14 steps), torch on 2 threads. Each encoder runs
   in a fresh spawned process so its peak RSS (VmHWM) is its own.
 * Actor decision latency per UAV on 1 thread, as the agent node decides: actor planes of one UAV
-  (features.actor_planes) + its full-resolution map channels and the encoder (pca / ae only) + the actor
-  forward + the masked choice.
+  (features.actor_planes) + its encoder inputs from the incrementally kept area grid
+  (BeliefStack.area_channels) and the encoder (pca / ae only) + the actor forward + the masked choice.
+  The full-resolution path the encoders had before (features.map_channels, then the encoder's own
+  downsampling) is timed beside it as `map_channels` / `decision_<kind>_full_resolution`.
+* Targets (issue 15): cycle <= 1.25 x none, decision <= 1 ms p50, peak RSS <= 500 MiB, for every encoder.
 
 The pca / ae artifacts here are *unfitted* (random orthonormal components, an untrained autoencoder of the
 fitted architecture): their compute cost does not depend on the weights, and the benchmark must not depend
@@ -111,6 +114,7 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
         policies[kind] = ActorPolicy(ActorNetwork(spec, ActorArchitecture()).eval(), encoder)
     mask = missions.action_masks()[0, agent:agent + 1]
     m = int(missions.agent_maps[0, agent])
+    missions.stack.enable_area(32)   # as an ADR agent keeps it from its first measurement on
 
     def lookahead_of_one_uav():
         return missions.lookahead.normalized(missions.stack.logodds, [m], missions.nodes[0, agent:agent + 1], mask)
@@ -121,14 +125,22 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
                             missions.stack.pooled_mean(m)[None], missions.bounds[0, agent:agent + 1],
                             missions.bounds[0][None], lookahead_of_one_uav())
 
-    def decide(policy):
+    def encoder_inputs_of_one_uav():
+        return missions.stack.area_channels(m, missions.bounds[0, agent], missions.bounds[0], missions.links[0, agent])
+
+    def decide(policy, full_resolution=False):
         planes = planes_of_one_uav()
-        features = policy.encode_maps(missions.map_channels(0, agent)[None]) if policy.uses_map_channels else None
+        features = None
+        if policy.uses_map_channels:
+            features = (policy.encode_maps(missions.map_channels(0, agent)[None]) if full_resolution
+                        else policy.encode_inputs(encoder_inputs_of_one_uav()[None]))
         return policy.act(planes, mask, features)
 
     parts = {'planes': planes_of_one_uav, 'lookahead': lookahead_of_one_uav,
-             'map_channels': lambda: missions.map_channels(0, agent)}
+             'map_channels': lambda: missions.map_channels(0, agent), 'encoder_inputs': encoder_inputs_of_one_uav}
     functions = {f'decision_{kind}': (lambda p=p: decide(p)) for kind, p in policies.items()}
+    functions.update({f'decision_{kind}_full_resolution': (lambda p=p: decide(p, True))
+                      for kind, p in policies.items() if p.uses_map_channels})
     functions.update(parts)
     samples = {name: [] for name in functions}
     for function in functions.values():
@@ -161,13 +173,18 @@ def main(argv=None) -> int:
         latency = decision_latency(paths, args.decisions)
     for kind in ENCODERS:
         figures['encoders'][kind]['decision_ms'] = latency[f'decision_{kind}']
-        figures['encoders'][kind]['meets_5ms_decision_target'] = latency[f'decision_{kind}']['median_ms'] <= 5.0
+        figures['encoders'][kind]['meets_1ms_decision_target'] = latency[f'decision_{kind}']['median_ms'] <= 1.0
+        if f'decision_{kind}_full_resolution' in latency:
+            figures['encoders'][kind]['decision_full_resolution_ms'] = latency[f'decision_{kind}_full_resolution']
     figures['decision_parts_ms'] = {'actor_planes': latency['planes'], 'lookahead_gains': latency['lookahead'],
-                                    'map_channels': latency['map_channels']}
+                                    'map_channels_full_resolution': latency['map_channels'],
+                                    'encoder_inputs': latency['encoder_inputs']}
     base = figures['encoders']['none']
     for kind in ENCODERS:
         entry = figures['encoders'][kind]
         entry['cycle_time_vs_none'] = entry['cycle_s'] / base['cycle_s']
+        entry['meets_1_25x_cycle_target'] = entry['cycle_time_vs_none'] <= 1.25
+        entry['meets_500mib_rss_target'] = entry['peak_rss_mib'] <= 500
     print(f"{'encoder':8} {'cycle s':>8} {'collect s':>9} {'update s':>9} {'s/1k steps':>10} {'x none':>7} "
           f"{'decide ms':>9} {'peak MiB':>8}")
     for kind in ENCODERS:

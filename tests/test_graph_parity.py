@@ -66,11 +66,37 @@ def untrained_policy(tmp_path):
     return str(save_policy(tmp_path / 'policy.pt', network))
 
 
+def untrained_adr_policy(tmp_path, kind: str) -> str:
+    """An ADR actor artifact: a seeded `kind` encoder (PCA with a random orthonormal basis, or an untrained
+    autoencoder) saved as a real encoder artifact, and a seeded lookahead actor reading its features."""
+    import torch
+
+    from uav_ipp_agent.actor import ActorInputSpec, ActorNetwork, save_policy
+    from uav_ipp_agent.encoders import AutoEncoderMapEncoder, ConvAutoEncoder, PCAEncoder, map_encoder_input_shape
+    from uav_ipp_agent.mission import MissionConfig
+    shape = map_encoder_input_shape(MissionConfig().grid_size)
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    if kind == 'pca':
+        basis = np.linalg.qr(rng.normal(size=(32 * 32, 121)))[0].T.astype(np.float32)
+        encoder = PCAEncoder(shape, np.stack([basis] * shape[0]), np.full((shape[0], 32 * 32), 0.3, np.float32), 32)
+    else:
+        encoder = AutoEncoderMapEncoder('ae', shape, ConvAutoEncoder(shape[0], 32))
+    encoder_path = encoder.save(tmp_path / f'{kind}.npz')
+    network = ActorNetwork(ActorInputSpec.for_encoder(encoder, lookahead=True))
+    return str(save_policy(tmp_path / f'{kind}_policy.pt', network, encoder_path))
+
+
 # The actor runs with fewer UAVs and steps: every agent process imports torch.
-@pytest.mark.parametrize('planner, n_agents, budget', [('greedy', 3, 4), ('coma', 2, 3)])
+@pytest.mark.parametrize('planner, n_agents, budget', [('greedy', 3, 4), ('coma', 2, 3), ('coma-pca', 2, 3),
+                                                       ('coma-ae', 2, 3)])
 def test_graph_and_in_process_env_fly_the_same_mission(tmp_path, ros_env, planner, n_agents, budget, request):
+    """coma-pca / coma-ae: ADR actors; the agent nodes and the batched world feed their encoders the area grid
+    each keeps incrementally, and must agree bit for bit."""
     overrides = [f'seed={SEED}', f'n_agents={n_agents}', f'budget={budget}']
-    policy = request.getfixturevalue('untrained_policy') if planner == 'coma' else ''
+    policy = (request.getfixturevalue('untrained_policy') if planner == 'coma'
+              else untrained_adr_policy(tmp_path, planner.split('-')[1]) if planner.startswith('coma-') else '')
+    planner = planner.split('-')[0]
     run_dir = run_graph(tmp_path, ros_env, planner, overrides, ['--policy', policy] if policy else [])
     config, _ = prepare_mission(default_mission_file(), overrides)
     assert load_mission(run_dir / 'mission.yaml') == config

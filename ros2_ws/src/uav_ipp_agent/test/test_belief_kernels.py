@@ -29,6 +29,7 @@ def stack_with_interest(rng, n_maps):
         stack.set_interest(slot, rng.random((SMALL.grid_size,) * 2).astype(np.float32))
     stack.assign_interest([0, 2], 0)
     stack.assign_interest([3], 1)
+    stack.enable_area(8)
     return stack
 
 
@@ -36,7 +37,8 @@ def run_kernel(kernel, stack, maps, footprints, increments):
     group_map, group_start, order = group_by_map(maps)
     f = footprints
     n = maps.shape[0]
-    kernel(*stack._kernel_state(), stack.clip, belief._WEIGHT_THRESHOLD32, group_map, group_start, order,
+    kernel(*stack._kernel_state(), stack.area, stack.area_rows, stack.area_cols, stack.clip, belief._WEIGHT_THRESHOLD32,
+           group_map, group_start, order,
            np.arange(n), np.arange(n), f.row0, f.col0, f.n_rows, f.n_cols, f.pixel_rows, f.pixel_cols,
            np.ascontiguousarray(increments))
 
@@ -56,6 +58,7 @@ def test_parallel_kernel_equals_serial_kernel_bit_for_bit():
     np.testing.assert_array_equal(serial.logodds, parallel.logodds)
     np.testing.assert_array_equal(serial.totals, parallel.totals)
     np.testing.assert_array_equal(serial.pooled, parallel.pooled)
+    np.testing.assert_array_equal(serial.area, parallel.area)
 
 
 def test_interleaved_updates_equal_per_map_sequences():

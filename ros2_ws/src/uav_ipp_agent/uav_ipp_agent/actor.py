@@ -274,6 +274,20 @@ class ActorPolicy:
         """True when decisions need `encode_maps` of the full-resolution map channels."""
         return self.encoder is not None
 
+    @property
+    def encoder_input_size(self) -> int:
+        """The side S of the area-resampled map channels its encoder reads (`encode_inputs`)."""
+        if self.encoder is None:
+            raise ValueError("the 'none' policy uses the pooled actor planes: it needs no map channels")
+        return int(self.encoder.resample_size)
+
+    def encode_inputs(self, resampled_channels) -> np.ndarray:
+        """Encoder features ``(B, ...)`` of map channels already area-resampled to ``encoder_input_size``
+        (``(B, 4, S, S)``: `BeliefStack.area_channels`, kept incrementally; one batched call)."""
+        if self.encoder is None:
+            raise ValueError("the 'none' policy uses the pooled actor planes: it needs no map channels")
+        return self.encoder.encode_resampled(np.asarray(resampled_channels, dtype=np.float32))
+
     def encode_maps(self, map_channels) -> np.ndarray:
         """Encoder features ``(B, ...)`` of full-resolution map channels ``(B, 4, H, W)`` (one batched call)."""
         if self.encoder is None:

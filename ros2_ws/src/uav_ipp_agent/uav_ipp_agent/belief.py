@@ -32,6 +32,7 @@ import os
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -136,6 +137,42 @@ def run_kernel(serial, parallel, use_parallel: bool, *args):
     return serial(*args)
 
 
+# ---- area resampling ------------------------------------------------------------------------------
+
+def area_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, n_in) float64 matrix whose rows average the input cells overlapping each output cell (by overlap
+    length): area resampling, as cv2.INTER_AREA when shrinking. The ADR encoders' downsampling."""
+    if not 0 < n_out <= n_in:
+        raise ValueError(f'area resampling only shrinks: cannot map {n_in} cells to {n_out}')
+    scale = n_in / n_out
+    starts = np.arange(n_out)[:, None] * scale
+    cells = np.arange(n_in)[None, :]
+    overlap = np.clip(np.minimum(starts + scale, cells + 1) - np.maximum(starts, cells), 0.0, None)
+    return overlap / scale
+
+
+class AreaWeights(NamedTuple):
+    """`area_matrix` by input cell: each input cell overlaps at most two output cells."""
+
+    index: np.ndarray     # (n_in, 2) int64 output cells (the second equals the first when unused)
+    weight: np.ndarray    # (n_in, 2) float64 their weights (0 when unused)
+    run_end: np.ndarray   # (n_in,) bool: the next input cell has other weights, or this is the last one
+
+
+def area_weights(n_in: int, n_out: int) -> AreaWeights:
+    matrix = area_matrix(n_in, n_out)
+    index = np.zeros((n_in, 2), np.int64)
+    weight = np.zeros((n_in, 2), np.float64)
+    for k in range(n_in):
+        outputs = np.flatnonzero(matrix[:, k] > 0)[:2]
+        index[k, :] = outputs[0]
+        index[k, :outputs.size] = outputs
+        weight[k, :outputs.size] = matrix[outputs, k]
+    run_end = np.ones(n_in, bool)
+    run_end[:-1] = np.any(index[1:] != index[:-1], axis=1) | np.any(weight[1:] != weight[:-1], axis=1)
+    return AreaWeights(index, weight, run_end)
+
+
 # ---- numba kernels ----------------------------------------------------------------------------
 # The kernels read p and H from one module-level table over [-TABLE_LIMIT, TABLE_LIMIT] (any clip up
 # to the limit uses its middle part). numba freezes global arrays into the compiled code as constant
@@ -205,25 +242,29 @@ def _weight(l, threshold):
 
 
 @numba.njit(cache=True, nogil=True)
-def _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col_block, clip,
-                 threshold, m, row0, col0, n_rows, n_cols, pixel_rows, pixel_cols, pixel_logodds,
-                 cell_inc, acc_p, acc_h, acc_wh, acc_ih):
+def _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col_block, area, area_rows,
+                 area_cols, clip, threshold, m, row0, col0, n_rows, n_cols, pixel_rows, pixel_cols, pixel_logodds,
+                 cell_inc, acc_p, acc_h, acc_wh, acc_ih, acc_ap, acc_awh, area_acc):
     """Add pixel_logodds[pixel_rows[i], pixel_cols[j]] to cell (row0 + i, col0 + j) of map m.
 
     One pass per cell: add, clip, store, and the changes of p, H, w H (and interest H) go into
     per-column accumulators, reduced into the pooled blocks once per run of rows inside one
-    planning-grid row block. The cell loop has no reduction and no branch, so it vectorizes without
-    fastmath: the results do not depend on how (or in which thread) it was compiled.
+    planning-grid row block, and (with an area grid) into the area-resampled p and w H once per run of
+    rows with the same area weights (`AreaWeights`). The cell loop has no reduction and no branch, so it
+    vectorizes without fastmath: the results do not depend on how (or in which thread) it was compiled.
     """
     if n_rows <= 0 or n_cols <= 0:
         return
     prob = _TABLE_P
     ent = _TABLE_H
     slot = map_interest[m]
+    track_area = area.shape[0] > 0
     acc_p[:n_cols] = 0.0
     acc_h[:n_cols] = 0.0
     acc_wh[:n_cols] = 0.0
     acc_ih[:n_cols] = 0.0
+    acc_ap[:n_cols] = 0.0
+    acc_awh[:n_cols] = 0.0
     previous_pixel_row = -1
     for i in range(n_rows):
         r = row0 + i
@@ -248,10 +289,14 @@ def _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col
                 k_new = _table_index(new)
                 h_old = ent[k_old]
                 h_new = ent[k_new]
-                acc_p[j] += prob[k_new] - prob[k_old]
+                d_p = prob[k_new] - prob[k_old]
+                d_wh = _weight(new, threshold) * h_new - _weight(old, threshold) * h_old
+                acc_p[j] += d_p
                 acc_h[j] += h_new - h_old
-                acc_wh[j] += _weight(new, threshold) * h_new - _weight(old, threshold) * h_old
+                acc_wh[j] += d_wh
                 acc_ih[j] += interest_row[j] * (h_new - h_old)
+                acc_ap[j] += d_p
+                acc_awh[j] += d_wh
         else:
             for j in range(n_cols):
                 old = row[j]
@@ -261,12 +306,18 @@ def _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col
                 k_new = _table_index(new)
                 h_old = ent[k_old]
                 h_new = ent[k_new]
-                acc_p[j] += prob[k_new] - prob[k_old]
+                d_p = prob[k_new] - prob[k_old]
+                d_wh = _weight(new, threshold) * h_new - _weight(old, threshold) * h_old
+                acc_p[j] += d_p
                 acc_h[j] += h_new - h_old
-                acc_wh[j] += _weight(new, threshold) * h_new - _weight(old, threshold) * h_old
+                acc_wh[j] += d_wh
+                acc_ap[j] += d_p
+                acc_awh[j] += d_wh
         if i == n_rows - 1 or row_block[r + 1] != row_block[r]:
             _flush_columns(pooled, totals, slot, col_block, m, row_block[r], col0, n_cols,
                            acc_p, acc_h, acc_wh, acc_ih)
+        if track_area and (i == n_rows - 1 or area_rows.run_end[r]):
+            _flush_area(area, area_rows, area_cols, m, r, col0, n_cols, acc_ap, acc_awh, area_acc)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -308,8 +359,32 @@ def _flush_columns(pooled, totals, slot, col_block, m, br, col0, n_cols, acc_p, 
     acc_ih[:n_cols] = 0.0
 
 
-def _apply_grouped_impl(logodds, pooled, totals, interest, map_interest, row_block, col_block,
-                        clip, threshold, group_map, group_start, update_order, update_footprint,
+@numba.njit(cache=True, nogil=True)
+def _flush_area(area, area_rows, area_cols, m, r, col0, n_cols, acc_ap, acc_awh, area_acc):
+    """Add the per-column changes of p and w H, summed over a run of rows that ends at row r (rows with the
+    same area weights), to area[m]: each column to its (at most two) area columns, the result times row r's
+    weights to its (at most two) area rows; then zero the accumulators."""
+    area_acc[:] = 0.0
+    for j in range(n_cols):
+        c = col0 + j
+        for s in range(2):
+            w = area_cols.weight[c, s]
+            o = area_cols.index[c, s]
+            area_acc[0, o] += w * acc_ap[j]
+            area_acc[1, o] += w * acc_awh[j]
+    for s in range(2):
+        w = area_rows.weight[r, s]
+        if w != 0.0:
+            o = area_rows.index[r, s]
+            for q in range(area_acc.shape[1]):
+                area[m, 0, o, q] += w * area_acc[0, q]
+                area[m, 1, o, q] += w * area_acc[1, q]
+    acc_ap[:n_cols] = 0.0
+    acc_awh[:n_cols] = 0.0
+
+
+def _apply_grouped_impl(logodds, pooled, totals, interest, map_interest, row_block, col_block, area, area_rows,
+                        area_cols, clip, threshold, group_map, group_start, update_order, update_footprint,
                         update_increment, fp_row0, fp_col0, fp_n_rows, fp_n_cols, fp_pixel_rows,
                         fp_pixel_cols, pixel_logodds):
     """Updates grouped by map: group g applies updates update_order[group_start[g]:group_start[g+1]],
@@ -323,13 +398,16 @@ def _apply_grouped_impl(logodds, pooled, totals, interest, map_interest, row_blo
         acc_h = np.empty(width, dtype=np.float32)
         acc_wh = np.empty(width, dtype=np.float32)
         acc_ih = np.empty(width, dtype=np.float32)
+        acc_ap = np.empty(width, dtype=np.float32)
+        acc_awh = np.empty(width, dtype=np.float32)
+        area_acc = np.empty((2, area.shape[3]), dtype=np.float64)
         for q in range(group_start[g], group_start[g + 1]):
             u = update_order[q]
             k = update_footprint[u]
-            _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col_block,
-                         clip, threshold, m, fp_row0[k], fp_col0[k], fp_n_rows[k], fp_n_cols[k],
+            _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col_block, area, area_rows,
+                         area_cols, clip, threshold, m, fp_row0[k], fp_col0[k], fp_n_rows[k], fp_n_cols[k],
                          fp_pixel_rows[k], fp_pixel_cols[k], pixel_logodds[update_increment[u]],
-                         cell_inc, acc_p, acc_h, acc_wh, acc_ih)
+                         cell_inc, acc_p, acc_h, acc_wh, acc_ih, acc_ap, acc_awh, area_acc)
 
 
 # One body, two builds: prange is a plain range in the serial one.
@@ -402,6 +480,78 @@ def _map_stat(logodds, threshold, stat, out):
                 out_row[c] = _weight(row[c], threshold) * ent[_table_index(row[c])]
 
 
+@numba.njit(cache=True, nogil=True)
+def _footprint_area_channels(logodds, threshold, area, cumulative, rects, n_rects, out):
+    """The area-resampled footprint channels of one map into out (2, S, S) float64 (zeroed here): [0] the
+    weighted entropy of the cells under rects[0] (the UAV's own footprint), [1] the indicator of the union of
+    rects[:n_rects] (rows r0, r1, cols c0, c1), by compressed coordinates: the union is a set of disjoint
+    cells of the grid of all rectangle edges, each the outer product of its row and column weight sums
+    (`cumulative[k] - cumulative[j]`: the area weights of cells j .. k - 1; rows and columns share them)."""
+    ent = _TABLE_H
+    size = out.shape[1]
+    out[:] = 0.0
+    r0, r1, c0, c1 = rects[0, 0], rects[0, 1], rects[0, 2], rects[0, 3]
+    if r1 > r0 and c1 > c0:
+        lo, hi = area.index[c0, 0], area.index[c1 - 1, 1] + 1     # the area columns the footprint touches
+        n = c1 - c0
+        values = np.empty(n, dtype=np.float32)
+        run_acc = np.zeros(n)                                      # per cell, summed over a run of equal-weight rows
+        row_acc = np.zeros(size)
+        for r in range(r0, r1):
+            row = logodds[r, c0:c1]
+            for j in range(n):                                     # vectorizes: no scatter in this loop
+                l = row[j]
+                values[j] = _weight(l, threshold) * ent[_table_index(l)]
+            for j in range(n):
+                run_acc[j] += values[j]
+            if r == r1 - 1 or area.run_end[r]:                     # flush the run: columns, then its rows
+                row_acc[lo:hi] = 0.0
+                for j in range(n):
+                    c = c0 + j
+                    row_acc[area.index[c, 0]] += area.weight[c, 0] * run_acc[j]
+                    row_acc[area.index[c, 1]] += area.weight[c, 1] * run_acc[j]
+                    run_acc[j] = 0.0
+                for s in range(2):
+                    w = area.weight[r, s]
+                    if w != 0.0:
+                        o = area.index[r, s]
+                        for q in range(lo, hi):
+                            out[0, o, q] += w * row_acc[q]
+    edges_r = np.unique(np.concatenate((rects[:n_rects, 0], rects[:n_rects, 1])))
+    edges_c = np.unique(np.concatenate((rects[:n_rects, 2], rects[:n_rects, 3])))
+    for a in range(edges_r.shape[0] - 1):
+        ra, rb = edges_r[a], edges_r[a + 1]
+        i_lo, i_hi = area.index[ra, 0], area.index[rb - 1, 1] + 1
+        for b in range(edges_c.shape[0] - 1):
+            ca, cb = edges_c[b], edges_c[b + 1]
+            covered = False
+            for k in range(n_rects):
+                if rects[k, 0] <= ra and rb <= rects[k, 1] and rects[k, 2] <= ca and cb <= rects[k, 3]:
+                    covered = True
+                    break
+            if not covered:
+                continue
+            j_lo, j_hi = area.index[ca, 0], area.index[cb - 1, 1] + 1
+            for i in range(i_lo, i_hi):
+                w_row = cumulative[rb, i] - cumulative[ra, i]
+                for j in range(j_lo, j_hi):
+                    out[1, i, j] += w_row * (cumulative[cb, j] - cumulative[ca, j])
+
+
+@numba.njit(cache=True, nogil=True)
+def _area_channels_batch(logodds, threshold, area_grid, area, cumulative, maps, rects, n_rects, out):
+    """out[k] (4, S, S) float32 = the area channels of map maps[k] with footprint rectangles rects[k, :n_rects[k]]
+    (the own one first): P and w H from the kept area grid, the footprint channels computed here."""
+    footprint = np.empty((2, out.shape[2], out.shape[3]))
+    for k in range(maps.shape[0]):
+        m = maps[k]
+        _footprint_area_channels(logodds[m], threshold, area, cumulative, rects[k], n_rects[k], footprint)
+        out[k, 0] = area_grid[m, 0]
+        out[k, 1] = area_grid[m, 1]
+        out[k, 2] = footprint[0]
+        out[k, 3] = footprint[1]
+
+
 def _fill_maps_impl(logodds, maps, value):
     """logodds[maps[q]] = value, one map per iteration (in parallel in the parallel build)."""
     for q in numba.prange(maps.shape[0]):
@@ -448,7 +598,10 @@ class BeliefStack:
     Arrays (public, read them freely, write only through the methods):
       logodds (n_maps, H, W) float32; totals (n_maps, 3) float64 [TOTAL_*];
       pooled (n_maps, 3, Bh, Bw) float64 [STAT_*] (shape (0, ...) when pool_shape is None);
-      block_cells (Bh, Bw) cell counts per block; map_interest (n_maps,) interest slot or -1.
+      block_cells (Bh, Bw) cell counts per block; map_interest (n_maps,) interest slot or -1;
+      area (n_maps, 2, S, S) float64: P and w H of every map area-resampled to S x S (`area_matrix`), kept
+      up to date by the update kernel once `enable_area(S)` was called (shape (0, 2, 1, 1) before): the
+      ADR encoders' input resolution, so no decision resamples a full map (`area_channels`).
     """
 
     def __init__(self, config: MissionConfig, n_maps: int, pool_shape=(-1, -1),
@@ -477,7 +630,29 @@ class BeliefStack:
                          if n_interest_slots else _NO_INTEREST)
         self._interest_sum = np.zeros(max(n_interest_slots, 1), dtype=np.float64)
         self.map_interest = np.full(n_maps, -1, dtype=np.int32)
+        self.area_size = 0
+        self.area = np.zeros((0, 2, 1, 1), dtype=np.float64)
+        self.area_rows = self.area_cols = AreaWeights(np.zeros((size, 2), np.int64), np.zeros((size, 2)),
+                                                      np.ones(size, bool))
         self.reset()
+
+    def enable_area(self, size: int):
+        """Keep every map's P and w H area-resampled to size x size from now on (`area`); no-op when already."""
+        if self.area_size == size:
+            return
+        cells = self.logodds.shape[1]
+        self.area_size = int(size)
+        self.area_rows = self.area_cols = area_weights(cells, self.area_size)
+        self.area_cumulative = np.concatenate([np.zeros((1, self.area_size)),
+                                               np.cumsum(area_matrix(cells, self.area_size).T, axis=0)])
+        self.area = np.zeros((self.n_maps, 2, self.area_size, self.area_size), dtype=np.float64)
+        for m in range(self.n_maps):
+            self._recompute_area(m)
+
+    def _recompute_area(self, m: int):
+        matrix = area_matrix(self.logodds.shape[1], self.area_size)
+        for k, stat in enumerate((STAT_PROBABILITY, STAT_WEIGHTED_ENTROPY)):
+            self.area[m, k] = matrix @ self.map_stat(m, stat).astype(np.float64) @ matrix.T
 
     # -- bookkeeping --
     def _kernel_state(self):
@@ -504,6 +679,10 @@ class BeliefStack:
         if self.pool_shape:
             self.pooled[maps] = np.stack([p0 * self.block_cells, h0 * self.block_cells,
                                           wh0 * self.block_cells])
+        if self.area_size:
+            matrix = area_matrix(self.logodds.shape[1], self.area_size)
+            ones = np.outer(matrix.sum(axis=1), matrix.sum(axis=1))   # 1 up to rounding, as the full product
+            self.area[maps] = np.stack([p0 * ones, wh0 * ones])
 
     def set_interest(self, slot: int, interest: np.ndarray, refresh: bool = True):
         """Store a ground-truth interest map (H, W) in [0, 1] in `slot` and refresh maps using it
@@ -524,8 +703,10 @@ class BeliefStack:
             self.recompute(int(m))
 
     def recompute(self, m: int):
-        """Recompute totals and pooled sums of map m from its cells (O(H W))."""
+        """Recompute totals, pooled sums (and the area grid) of map m from its cells (O(H W))."""
         _recompute(*self._kernel_state(), _WEIGHT_THRESHOLD32, m)
+        if self.area_size:
+            self._recompute_area(m)
 
     # -- updates --
     def apply(self, maps, footprints: Footprints, pixel_logodds, footprint_index=None,
@@ -561,7 +742,8 @@ class BeliefStack:
         cells = int(np.sum(f.n_rows[footprint_index].astype(np.int64) * f.n_cols[footprint_index]))
         run_kernel(_apply_grouped_serial, _apply_grouped_parallel,
                    group_map.shape[0] > 1 and cells >= PARALLEL_MIN_CELLS,
-                   *self._kernel_state(), self.clip, _WEIGHT_THRESHOLD32, group_map, group_start, order,
+                   *self._kernel_state(), self.area, self.area_rows, self.area_cols, self.clip, _WEIGHT_THRESHOLD32,
+                   group_map, group_start, order,
                    footprint_index, increment_index, f.row0, f.col0, f.n_rows, f.n_cols,
                    f.pixel_rows, f.pixel_cols, pixel_logodds)
 
@@ -581,6 +763,31 @@ class BeliefStack:
         """(H, W) float32 probability / entropy / weighted entropy (STAT_*) of map m."""
         out = np.empty(self.logodds.shape[1:], dtype=np.float32)
         _map_stat(self.logodds[m], _WEIGHT_THRESHOLD32, stat, out)
+        return out
+
+    def area_channels(self, m: int, own_bounds, team_bounds, team_known) -> np.ndarray:
+        """(4, S, S) float32: `features.map_channels` of map m, area-resampled to the `enable_area` size, built
+        from the maintained area grid and the footprint rectangles only (no full-map pass): equal to
+        `area_matrix` @ map_channels @ `area_matrix`.T up to float rounding (uav_ipp_sim/test/test_encoder_inputs.py).
+        own_bounds (4,); team_bounds (N, 4) with team_known (N,) bool, as `features.map_channels` takes them."""
+        return self.area_channels_batch([m], np.asarray(own_bounds)[None], np.asarray(team_bounds)[None],
+                                        np.asarray(team_known)[None])[0]
+
+    def area_channels_batch(self, maps, own_bounds, team_bounds, team_known) -> np.ndarray:
+        """`area_channels` of K maps in one call: maps (K,), own_bounds (K, 4), team_bounds (K, N, 4), team_known
+        (K, N) -> (K, 4, S, S) float32."""
+        if not self.area_size:
+            raise ValueError('area_channels needs enable_area(size) first')
+        maps = np.ascontiguousarray(np.atleast_1d(maps), dtype=np.int64)
+        known = np.asarray(team_known, dtype=bool).reshape(maps.shape[0], -1)
+        bounds = np.asarray(team_bounds, dtype=np.int64).reshape(maps.shape[0], -1, 4)
+        order = np.argsort(~known, axis=1, kind='stable')          # the known teammates first, in index order
+        rects = np.empty((maps.shape[0], bounds.shape[1] + 1, 4), dtype=np.int64)
+        rects[:, 0] = np.asarray(own_bounds, dtype=np.int64).reshape(-1, 4)
+        rects[:, 1:] = np.take_along_axis(bounds, order[..., None], axis=1)
+        out = np.empty((maps.shape[0], 4, self.area_size, self.area_size), dtype=np.float32)
+        _area_channels_batch(self.logodds, _WEIGHT_THRESHOLD32, self.area, self.area_rows, self.area_cumulative, maps,
+                             rects, 1 + known.sum(axis=1).astype(np.int64), out)
         return out
 
     def pooled_mean(self, m: int | None = None) -> np.ndarray:

@@ -25,7 +25,10 @@ full-resolution PCA would be a 243k x 121 product per channel (~30 ms), far over
 and a conv AE at 493 x 493 would be slower still. Area downsampling to 32 x 32 (1.56 m cells, still finer
 than the smallest 5.77 m footprint) is two small matrix products (~0.4 ms for 3 channels on 1 thread), and
 PCA inference is then one batched matrix product. The same resampling (``area_resize``, identical to
-``cv2.INTER_AREA`` when shrinking) produces the ``none`` encoder's 11 x 11 output.
+``cv2.INTER_AREA`` when shrinking) produces the ``none`` encoder's 11 x 11 output. In flight and in training
+rollouts not even that runs: the belief kernels keep every map's channels area-resampled to the encoder's
+input size as measurements land (``belief.BeliefStack.area_channels``), and ``encode_resampled`` takes those
+directly (``resample_size`` x ``resample_size``); ``encode`` of full-resolution maps gives the same features.
 
 Channels: PCA keeps one basis per channel (the channels have different statistics: a probability map, its
 entropy, a binary footprint map), so its output keeps the channel axis for the actor's conv layers. The
@@ -59,6 +62,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .atomic_files import atomic_write
+from .belief import area_matrix
 from .features import MAP_CHANNELS
 
 ARTIFACT_FORMAT_VERSION = 1
@@ -91,14 +95,8 @@ def library_versions() -> dict[str, str]:
 
 @functools.lru_cache(maxsize=32)
 def _area_matrix(n_in: int, n_out: int) -> torch.Tensor:
-    """(n_out, n_in) matrix whose rows average the input cells overlapping each output cell (by overlap length)."""
-    if not 0 < n_out <= n_in:
-        raise ValueError(f'area resampling only shrinks: cannot map {n_in} cells to {n_out}')
-    scale = n_in / n_out
-    starts = np.arange(n_out)[:, None] * scale
-    cells = np.arange(n_in)[None, :]
-    overlap = np.clip(np.minimum(starts + scale, cells + 1) - np.maximum(starts, cells), 0.0, None)
-    return torch.from_numpy((overlap / scale).astype(np.float32))
+    """(n_out, n_in) float32 `belief.area_matrix`: rows average the input cells overlapping each output cell."""
+    return torch.from_numpy(area_matrix(n_in, n_out).astype(np.float32))
 
 
 def area_resize(maps: torch.Tensor, size: int) -> torch.Tensor:
@@ -257,6 +255,32 @@ class MapEncoder(abc.ABC):
         return features.numpy() if as_numpy else features
 
     @property
+    def resample_size(self) -> int | None:
+        """The side S its network reads after area-resampling the maps (`encode_resampled`); None for `none`."""
+        return None
+
+    def _encode_resampled(self, maps: torch.Tensor) -> torch.Tensor:
+        raise ValueError(f'the {self.kind} encoder reads full-resolution maps only')
+
+    def encode_resampled(self, maps: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
+        """Encode map channels already area-resampled to ``resample_size`` (``(B, C, S, S)`` or one set), e.g.
+        `BeliefStack.area_channels`, kept incrementally: the features `encode` gives for the full-resolution
+        maps (up to float rounding), without the per-decision full-map resampling."""
+        as_numpy = not isinstance(maps, torch.Tensor)
+        x = _to_float_tensor(maps)
+        single = x.dim() == 3
+        if single:
+            x = x.unsqueeze(0)
+        shape = (self.input_shape[0], self.resample_size, self.resample_size)
+        if self.resample_size is None or x.dim() != 4 or tuple(x.shape[1:]) != shape:
+            raise ValueError(f'{self.kind} encoder expects resampled maps of shape (B, {shape}), got {tuple(x.shape)}')
+        with torch.no_grad():
+            features = self._encode_resampled(x)
+        if single:
+            features = features[0]
+        return features.numpy() if as_numpy else features
+
+    @property
     def metadata(self) -> dict[str, Any]:
         """Everything but the weights: kind, shapes, config, fit info (data hash, preset, scores), versions."""
         return {'format_version': ARTIFACT_FORMAT_VERSION, 'kind': self.kind, 'input_shape': list(self.input_shape),
@@ -351,12 +375,19 @@ class PCAEncoder(MapEncoder):
             return (self.input_shape[0], side, side)
         return (self.input_shape[0], self.n_components)
 
+    @property
+    def resample_size(self) -> int:
+        return self.downsample_size
+
     def _flat_centred(self, maps: torch.Tensor) -> torch.Tensor:
         return area_resize(maps, self.downsample_size).flatten(2) - self.mean
 
     def _encode(self, maps: torch.Tensor) -> torch.Tensor:
+        return self._encode_resampled(area_resize(maps, self.downsample_size))
+
+    def _encode_resampled(self, maps: torch.Tensor) -> torch.Tensor:
         # (B, C, D) x (C, K, D) -> (B, C, K): one batched product, a (D x K) matmul per channel.
-        scores = torch.einsum('bcd,ckd->bck', self._flat_centred(maps), self.components)
+        scores = torch.einsum('bcd,ckd->bck', maps.flatten(2) - self.mean, self.components)
         if self.score_scale is not None:
             scores = scores / self.score_scale
         return scores.reshape(maps.shape[0], *self.output_shape)
@@ -414,8 +445,15 @@ class AutoEncoderMapEncoder(MapEncoder):
     def output_shape(self) -> tuple[int, ...]:
         return (self.network.latent_dim,)
 
+    @property
+    def resample_size(self) -> int:
+        return self.downsample_size
+
     def _encode(self, maps: torch.Tensor) -> torch.Tensor:
         return self.network.encode(area_resize(maps, self.downsample_size))
+
+    def _encode_resampled(self, maps: torch.Tensor) -> torch.Tensor:
+        return self.network.encode(maps)
 
     def reconstruct(self, maps: np.ndarray | torch.Tensor) -> torch.Tensor:
         """``(B, C, S, S)`` reconstruction in [0, 1] at the downsampled resolution."""

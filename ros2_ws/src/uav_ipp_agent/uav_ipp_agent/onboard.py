@@ -80,12 +80,14 @@ class PolicyLoadError(RuntimeError):
 
 @dataclass
 class AgentObservation:
-    """What a learned actor decides on: actor planes (features.ACTOR_PLANES), the mask, and the
-    full-resolution map channels for an ADR encoder (computed only when asked for)."""
+    """What a learned actor decides on: actor planes (features.ACTOR_PLANES), the mask, and the map
+    channels for an ADR encoder (computed only when asked for): at full resolution, or area-resampled to the
+    encoder's input size from the incrementally kept area grid (what flies: no full-map pass)."""
 
-    planes: np.ndarray              # (7, Bh, Bw) float32
+    planes: np.ndarray              # (13, Bh, Bw) float32
     action_mask: np.ndarray         # (6,) bool
     map_channels: Callable[[], np.ndarray]
+    encoder_inputs: Callable[[], np.ndarray] | None = None   # (4, S, S), when the agent keeps an area grid
 
 
 @dataclass
@@ -132,9 +134,17 @@ class ActorPlanner:
     def reset(self, rng=None):
         pass
 
+    @property
+    def encoder_input_size(self) -> int | None:
+        """S of the area-resampled map channels its encoder reads; None when it reads none."""
+        return self.policy.encoder_input_size if self.policy.uses_map_channels else None
+
     def act_observed(self, observation: AgentObservation) -> tuple[int, np.ndarray]:
-        features = (self.policy.encode_maps(observation.map_channels()[None])
-                    if self.policy.uses_map_channels else None)
+        features = None
+        if self.policy.uses_map_channels:
+            features = (self.policy.encode_inputs(observation.encoder_inputs()[None])
+                        if observation.encoder_inputs is not None
+                        else self.policy.encode_maps(observation.map_channels()[None]))
         probs = self.policy.probabilities(observation.planes[None], observation.action_mask[None], features)[0]
         return int(np.argmax(probs)), probs
 
@@ -194,6 +204,9 @@ class OnboardAgent:
         self.grid = PlanningGrid(config)
         self.belief = BeliefMap(config, pool_shape=self.grid.shape)
         self.lookahead = LookaheadGains(config)
+        size = getattr(decider, 'encoder_input_size', None)
+        if size:  # an ADR actor: keep its encoder's input resolution up to date as measurements land
+            self.belief.stack.enable_area(size)
         self.lattice_tolerance = lattice_tolerance
         self.max_patches = max_patches
         self.future_steps = future_steps
@@ -425,7 +438,8 @@ class OnboardAgent:
                               self.belief.stack.pooled_mean(0)[None], self.own_bounds[None], team_bounds,
                               self.lookahead.normalized(self.belief.stack.logodds, [0], self.node[None], mask[None]))[0]
         stack, own, bounds, known = self.belief.stack, self.own_bounds, team_bounds[0], team_known[0]
-        return AgentObservation(planes, mask.copy(), lambda: map_channels(stack, 0, own, bounds, known))
+        return AgentObservation(planes, mask.copy(), lambda: map_channels(stack, 0, own, bounds, known),
+                                (lambda: stack.area_channels(0, own, bounds, known)) if stack.area_size else None)
 
     def fresh_teammates(self) -> dict[int, TeamPacket]:
         """Drivers mode: the teammates heard now (sender -> latest packet, for step >= self.step - 1)."""

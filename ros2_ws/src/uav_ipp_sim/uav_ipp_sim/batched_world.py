@@ -280,6 +280,16 @@ class BatchedMissions:
         return map_channels(self.stack, int(self.agent_maps[env, agent]), self.bounds[env, agent],
                             self.bounds[env], known)
 
+    def encoder_inputs(self, size: int) -> np.ndarray:
+        """(E, N, 4, size, size) float32: every agent's map channels area-resampled to an ADR encoder's input
+        size, from the incrementally kept area grid (`BeliefStack.area_channels`; the first call switches
+        it on): what `map_channels` followed by the encoder's own downsampling gives, without a full-map pass."""
+        self.stack.enable_area(size)
+        e, n = self.n_envs, self.n_agents
+        team_bounds = np.broadcast_to(self.bounds[:, None], (e, n, n, 4)).reshape(e * n, n, 4)
+        return self.stack.area_channels_batch(self.agent_maps.reshape(-1), self.bounds.reshape(e * n, 4), team_bounds,
+                                              self.links.reshape(e * n, n)).reshape(e, n, 4, size, size)
+
     def agent_logodds(self, env: int, agent: int) -> np.ndarray:
         """(H, W) view of one agent's belief log-odds."""
         return self.stack.logodds[self.agent_maps[env, agent]]

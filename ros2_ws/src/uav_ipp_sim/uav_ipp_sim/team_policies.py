@@ -28,21 +28,17 @@ POLICIES = BASELINE_PLANNERS + ('coma',)
 TeamPolicy = Callable[[BatchedMissions], np.ndarray]
 
 
-def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16) -> np.ndarray:
-    """``(E, N, *encoder output)`` features of every UAV's full-resolution map channels.
+def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 64) -> np.ndarray:
+    """``(E, N, *encoder output)`` features of every UAV's map channels, as the agent node computes them.
 
-    The cost is one full-map pass per channel and UAV (`BatchedMissions.map_channels`) plus the encoder;
-    ``chunk`` UAVs go through the encoder in one call."""
+    The channels come area-resampled to the encoder's input size from the grid the belief kernels keep up
+    to date (`BatchedMissions.encoder_inputs`): no full-map pass; ``chunk`` UAVs per encoder call."""
     e, n = missions.n_envs, missions.n_agents
-    size = missions.config.grid_size
-    pairs = [(env, agent) for env in range(e) for agent in range(n)]
+    inputs = missions.encoder_inputs(policy.encoder_input_size).reshape(e * n, len(MAP_CHANNELS), *([
+        policy.encoder_input_size] * 2))
     out = np.zeros((e * n, *policy.spec.encoder_output_shape), dtype=np.float32)
-    buffer = np.empty((min(chunk, len(pairs)), len(MAP_CHANNELS), size, size), dtype=np.float32)
-    for start in range(0, len(pairs), chunk):
-        block = pairs[start:start + chunk]
-        for k, (env, agent) in enumerate(block):
-            buffer[k] = missions.map_channels(env, agent)
-        out[start:start + len(block)] = policy.encode_maps(buffer[:len(block)])
+    for start in range(0, e * n, chunk):
+        out[start:start + chunk] = policy.encode_inputs(inputs[start:start + chunk])
     return out.reshape(e, n, *out.shape[1:])
 
 

@@ -8,13 +8,16 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from uav_ipp_agent.encoders import load_encoder
+from uav_ipp_agent.encoders import ConvAutoEncoder, load_encoder
 from uav_ipp_train.adr import map_dataset
 from uav_ipp_train.adr.encoder_fitting import (
     AdversarialEraser,
+    MapDiscriminator,
+    discriminator_loss,
     downsample_maps,
     fit_encoder,
     fit_pca,
+    generator_loss,
     resolve_preset,
     train_autoencoder,
 )
@@ -125,15 +128,56 @@ def test_autoencoder_variants_train(loss, tied):
     assert encoder.network.tied_weights is tied and losses[-1] < losses[0]
 
 
-def test_uae_reconstructs_erased_maps_better_than_plain_ae():
+@pytest.mark.parametrize('objective', ['gan'])   # worst_erasure: bench/bench_uae.py compares the two
+def test_uae_reconstructs_erased_maps_better_than_plain_ae(objective):
     maps = scenario_truth_maps(180)
     preset = resolve_preset('cpu', downsample_size=16, ae_epochs=50, ae_batch_size=32, heldout_fraction=0.2,
-                            uae_erase_fraction=(0.15, 0.35))
+                            uae_erase_fraction=(0.15, 0.35), uae_objective=objective)
     ae = train_autoencoder(maps, preset=preset, seed=0, progress=False)
     uae = train_autoencoder(maps, adversarial=True, preset=preset, seed=0, progress=False)
     # Both scored on the same fixed held-out erasures.
     ae_erased, uae_erased = (e.fit_info['heldout_erased_recon_mse'] for e in (ae, uae))
     assert uae.kind == 'uae' and uae_erased < 0.7 * ae_erased, (uae_erased, ae_erased)
+    assert ('discriminator_loss' in uae.fit_info['history']) == (objective == 'gan')
+
+
+def test_the_discriminator_learns_to_tell_real_maps_from_reconstructions():
+    """Eq. 15's inner max: against a fixed (untrained, so blurry) generator, D's loss falls and it separates the
+    real toy maps from their reconstructions."""
+    data = torch.from_numpy(downsample_maps(scenario_truth_maps(64), 16)[0])
+    torch.manual_seed(0)
+    generator = ConvAutoEncoder(1, 16)
+    discriminator = MapDiscriminator(1, 16)
+    optimizer = torch.optim.Adam(discriminator.parameters(), lr=2e-3, betas=(0.5, 0.999))
+    with torch.no_grad():
+        fake = torch.sigmoid(generator(data))
+    losses = []
+    for _ in range(60):
+        loss = discriminator_loss(discriminator, data, fake)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    with torch.no_grad():
+        accuracy = 0.5 * ((discriminator(data) > 0).float().mean() + (discriminator(fake) < 0).float().mean())
+    assert losses[-1] < 0.5 * losses[0] and accuracy > 0.9, (losses[0], losses[-1], float(accuracy))
+
+
+def test_the_generator_loss_is_reconstruction_plus_the_weighted_adversarial_term():
+    data = torch.from_numpy(downsample_maps(scenario_truth_maps(16), 16)[0])
+    torch.manual_seed(1)
+    generator, discriminator = ConvAutoEncoder(1, 16), MapDiscriminator(1, 16)
+    erased = data.clone()
+    erased[:, :, 4:10, 4:10] = 0.5
+    preset = resolve_preset('cpu', uae_adversarial_weight=0.3)
+    parts = generator_loss(generator, discriminator, data, erased, preset)
+    torch.testing.assert_close(parts['total'], parts['reconstruction'] + 0.3 * parts['adversarial'])
+    assert parts['reconstruction'] > 0 and parts['adversarial'] > 0
+    generator.zero_grad()
+    parts['adversarial'].backward()                     # the adversarial term trains the generator too
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in generator.parameters())
+    without = generator_loss(generator, discriminator, data, erased, resolve_preset('cpu', uae_adversarial_weight=0.0))
+    torch.testing.assert_close(without['total'], without['reconstruction'])
 
 
 def test_eraser_picks_worst_candidate_and_respects_area():

@@ -9,14 +9,20 @@ Autoencoder losses (paper Eqs. 8-14): ``mse`` = mean squared error of ``sigmoid(
 cross-entropy on the logits; optional tied decoder weights (W' = W^T) and weight decay as an L2 penalty
 (``Adam(weight_decay=lambda)`` adds ``lambda * W`` to the gradient, i.e. ``lambda/2 ||W||^2`` to the loss).
 
-UAE (paper Eq. 15, min over the AE, max over erasures of the reconstruction error of the *clean* map from an
-erased input): the inner max over all erasable regions is intractable, so the adversary plays a sampled best
-response. For every image it draws ``uae_candidates`` random rectangles (all channels erased to
-``uae_erase_value``, covering ``uae_erase_fraction`` of the area), evaluates the current AE on each without
-gradient, and keeps the rectangle whose reconstruction error is largest. The AE then takes a gradient step on
-``uae_clean_weight * L(x, AE(x)) + L(x, AE(erase(x, worst rectangle)))``. This is a lower bound of Eq. 15's
-max that tightens as the number of candidates grows, needs no second network (nothing to collapse), and
-stays adversarial because the worst rectangle is chosen against the AE's current weights.
+UAE, two objectives (``uae_objective``):
+
+``gan`` (the default; paper Eq. 15 as stated, ``min_G max_D E[log D(x) + log(1 - D(G(x~)))]``): the autoencoder
+is the generator G, reconstructing maps x~ with random rectangles erased (all channels set to
+``uae_erase_value`` over ``uae_erase_fraction`` of the area); a small convolutional discriminator D
+(`MapDiscriminator`) learns to tell real maps from reconstructions (binary cross-entropy, its own Adam at
+``uae_discriminator_lr``), and G's loss is ``uae_clean_weight * L(x, G(x)) + L(x, G(x~)) +
+uae_adversarial_weight * BCE(D(G(x~)), real)`` (`generator_loss`): reconstruction plus the non-saturating
+adversarial term. One D step, then one G step, per batch.
+
+``worst_erasure`` (the variant this project had before): no discriminator; the adversary plays a sampled best
+response over erasures: for every image ``uae_candidates`` random rectangles, the one the current AE
+reconstructs worst is kept, and the AE steps on ``uae_clean_weight * L(x, AE(x)) + L(x, AE(worst))``.
+docs/adr.md compares the two on held-out erased maps.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 from sklearn.decomposition import IncrementalPCA
+from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
 
@@ -68,6 +75,9 @@ class FitPreset:
     uae_erase_fraction: tuple[float, float] = (0.1, 0.4)
     uae_erase_value: float = 0.5  # "no information" for a probability map
     uae_clean_weight: float = 1.0
+    uae_objective: str = 'gan'  # "gan" (Eq. 15: a discriminator) or "worst_erasure" (sampled best-response eraser)
+    uae_adversarial_weight: float = 0.01  # weight of the generator's adversarial term (gan)
+    uae_discriminator_lr: float = 2e-4
 
 
 PRESETS = {
@@ -231,6 +241,41 @@ class AdversarialEraser:
         return candidates[losses.argmax(dim=0), torch.arange(n)]
 
 
+class MapDiscriminator(nn.Module):
+    """D of Eq. 15: real map sets ``(B, C, S, S)`` in [0, 1] vs reconstructions; one logit per set (real > 0)."""
+
+    def __init__(self, in_channels: int, input_size: int, width: int = 16):
+        super().__init__()
+        side = input_size // 4
+        self.features = nn.Sequential(
+            nn.Conv2d(in_channels, width, 4, stride=2, padding=1), nn.LeakyReLU(0.2),
+            nn.Conv2d(width, 2 * width, 4, stride=2, padding=1), nn.LeakyReLU(0.2))
+        self.head = nn.Linear(2 * width * side * side, 1)
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(maps).flatten(1)).squeeze(1)
+
+
+def discriminator_loss(discriminator: MapDiscriminator, real: torch.Tensor, fake: torch.Tensor) -> torch.Tensor:
+    """D's side of Eq. 15: -E[log D(x)] - E[log(1 - D(G(x~)))] (fake detached: only D learns here)."""
+    real_logits, fake_logits = discriminator(real), discriminator(fake.detach())
+    return (F.binary_cross_entropy_with_logits(real_logits, torch.ones_like(real_logits))
+            + F.binary_cross_entropy_with_logits(fake_logits, torch.zeros_like(fake_logits)))
+
+
+def generator_loss(network: ConvAutoEncoder, discriminator: MapDiscriminator, clean: torch.Tensor,
+                   erased: torch.Tensor, preset: FitPreset) -> dict[str, torch.Tensor]:
+    """G's side: reconstruction of the clean maps from clean and from erased inputs, plus the (non-saturating)
+    adversarial term that rewards reconstructions D takes for real. Returns the total and both parts."""
+    logits = network(erased)
+    reconstruction = (preset.uae_clean_weight * reconstruction_loss(network(clean), clean, preset.ae_loss).mean()
+                      + reconstruction_loss(logits, clean, preset.ae_loss).mean())
+    fake_logits = discriminator(torch.sigmoid(logits))
+    adversarial = F.binary_cross_entropy_with_logits(fake_logits, torch.ones_like(fake_logits))
+    return {'total': reconstruction + preset.uae_adversarial_weight * adversarial,
+            'reconstruction': reconstruction, 'adversarial': adversarial, 'fake': torch.sigmoid(logits)}
+
+
 def heldout_erasure_masks(n: int, size: int, preset: FitPreset, seed: int) -> torch.Tensor:
     """Fixed seeded random erasures used to score every autoencoder (and PCA) on the same occlusions."""
     eraser = AdversarialEraser(1, preset.uae_erase_fraction, preset.uae_erase_value,
@@ -257,21 +302,47 @@ def train_autoencoder(maps: MapSource, *, adversarial: bool = False, preset: str
         network = ConvAutoEncoder(data.shape[1], preset.downsample_size, preset.ae_latent_dim,
                                   tied_weights=preset.ae_tied_weights)
     generator = torch.Generator().manual_seed(seed)
+    if adversarial and preset.uae_objective not in ('gan', 'worst_erasure'):
+        raise ValueError(f"uae_objective must be 'gan' or 'worst_erasure', got {preset.uae_objective!r}")
     eraser = AdversarialEraser(preset.uae_candidates, preset.uae_erase_fraction, preset.uae_erase_value,
                                generator) if adversarial else None
+    gan = adversarial and preset.uae_objective == 'gan'
     optimizer = torch.optim.Adam(network.parameters(), lr=preset.ae_learning_rate,
                                  weight_decay=preset.ae_weight_decay)
+    discriminator = d_optimizer = None
+    if gan:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed + 1)
+            discriminator = MapDiscriminator(data.shape[1], preset.downsample_size)
+        d_optimizer = torch.optim.Adam(discriminator.parameters(), lr=preset.uae_discriminator_lr, betas=(0.5, 0.999))
+        history.update(discriminator_loss=[], discriminator_accuracy=[], generator_adversarial_loss=[])
 
     for epoch in tqdm(range(preset.ae_epochs), desc=f'train {kind}', unit='epoch', disable=not progress):
         network.train()
         epoch_loss, n_seen = 0.0, 0
+        d_sums = np.zeros(3)
         for batch_idx in torch.randperm(len(fit_maps), generator=generator).split(preset.ae_batch_size):
             batch = fit_maps[batch_idx]
-            loss = reconstruction_loss(network(batch), batch, preset.ae_loss).mean()
-            if eraser is not None:
-                erased = eraser.worst_case(network, batch, preset.ae_loss)
-                loss = (preset.uae_clean_weight * loss
-                        + reconstruction_loss(network(erased), batch, preset.ae_loss).mean())
+            if gan:
+                erased = erase_regions(batch, eraser.random_masks(len(batch), batch.shape[-1]), preset.uae_erase_value)
+                with torch.no_grad():
+                    fake = torch.sigmoid(network(erased))
+                d_loss = discriminator_loss(discriminator, batch, fake)       # 1. D: real vs reconstructed
+                d_optimizer.zero_grad()
+                d_loss.backward()
+                d_optimizer.step()
+                with torch.no_grad():
+                    accuracy = 0.5 * ((discriminator(batch) > 0).float().mean()
+                                      + (discriminator(fake) < 0).float().mean())
+                parts = generator_loss(network, discriminator, batch, erased, preset)   # 2. G
+                loss = parts['total']
+                d_sums += np.array([d_loss.item(), accuracy.item(), parts['adversarial'].item()]) * len(batch_idx)
+            else:
+                loss = reconstruction_loss(network(batch), batch, preset.ae_loss).mean()
+                if eraser is not None:
+                    erased = eraser.worst_case(network, batch, preset.ae_loss)
+                    loss = (preset.uae_clean_weight * loss
+                            + reconstruction_loss(network(erased), batch, preset.ae_loss).mean())
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
@@ -282,8 +353,12 @@ def train_autoencoder(maps: MapSource, *, adversarial: bool = False, preset: str
             clean_mse = _mse(torch.sigmoid(network(heldout_maps)), heldout_maps)
             erased_input = erase_regions(heldout_maps, heldout_masks, preset.uae_erase_value)
             erased_mse = _mse(torch.sigmoid(network(erased_input)), heldout_maps)
-        for name, value in (('train_loss', epoch_loss / n_seen), ('heldout_recon_mse', clean_mse),
-                            ('heldout_erased_recon_mse', erased_mse)):
+        rows = [('train_loss', epoch_loss / n_seen), ('heldout_recon_mse', clean_mse),
+                ('heldout_erased_recon_mse', erased_mse)]
+        if gan:
+            rows += list(zip(('discriminator_loss', 'discriminator_accuracy', 'generator_adversarial_loss'),
+                             (d_sums / n_seen).tolist()))
+        for name, value in rows:
             history[name].append(value)
             if writer:
                 writer.add_scalar(f'{kind}/{name}', value, epoch)

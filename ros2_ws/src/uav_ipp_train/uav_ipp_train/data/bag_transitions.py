@@ -45,8 +45,9 @@ class ReplayDecider:
 
     name = 'replay'
 
-    def __init__(self, actions: dict[int, int]):
+    def __init__(self, actions: dict[int, int], encoder_input_size: int | None = None):
         self.actions = actions
+        self.encoder_input_size = encoder_input_size   # the replayed agent keeps an ADR encoder's inputs
 
     def act(self, view) -> int:
         return self.actions[view.step]
@@ -104,16 +105,17 @@ def transitions_from_graph_bag(bag, config: MissionConfig, episode_id: int = 0) 
 
 
 def transitions_from_inputs(inputs: dict[int, dict], config: MissionConfig, episode_id: int = 0,
-                            encode=None) -> list:
-    """The Transition-shaped records of one mission from `MissionInputs.per_uav` (module doc). With `encode`
-    (map channels (C, H, W) -> encoder features, an ADR policy's encoder) each record also carries the
-    features every agent's actor saw (`map_features`, (N, *F))."""
+                            policy=None) -> list:
+    """The Transition-shaped records of one mission from `MissionInputs.per_uav` (module doc). With an ADR
+    `policy` (an ActorPolicy whose encoder reads map channels) each record also carries the features every
+    agent's actor saw (`map_features`, (N, *F)), computed as the agent node computes them."""
     n, budget = config.n_agents, config.budget
     steps = {}   # uav -> sorted stamps that have both an image and a pose
     for uav, box in inputs.items():
         steps[uav] = sorted(set(box['images']) & set(box['poses']))
     n_steps = min([len(s) for s in steps.values()] + [budget + 1])
-    agents = [OnboardAgent(config, uav, ReplayDecider({})) for uav in range(n)]
+    size = policy.encoder_input_size if policy is not None and policy.uses_map_channels else None
+    agents = [OnboardAgent(config, uav, ReplayDecider({}, size)) for uav in range(n)]
     global_map = BeliefStack(config, 1, pool_shape=agents[0].grid.shape)
     camera, lattice, grid = agents[0].camera, agents[0].lattice, agents[0].grid
     rows: list[dict] = []
@@ -161,8 +163,8 @@ def transitions_from_inputs(inputs: dict[int, dict], config: MissionConfig, epis
         remaining = np.full((1, n), budget - t, dtype=np.int64)
         state = critic_planes(grid, nodes[None], remaining, budget, global_map.pooled_mean(0)[None],
                               np.stack([agent.own_bounds for agent in agents])[None])[0]
-        features = None if encode is None else \
-            np.stack([encode(agent.last_observation.map_channels()) for agent in agents])
+        features = None if size is None else \
+            policy.encode_inputs(np.stack([agent.last_observation.encoder_inputs() for agent in agents]))
         rows.append({'planes': np.stack([agent.observations[-1] for agent in agents]), 'features': features,
                      'masks': np.stack([d.action_mask for d in decisions]),
                      'actions': np.asarray([d.action for d in decisions]), 'state': state,
@@ -206,9 +208,10 @@ def _bag_inputs(bag, config: MissionConfig) -> dict[int, dict]:
 
 
 def episodes_from_inputs(inputs: dict[int, dict], config: MissionConfig, assembler: EpisodeAssembler,
-                         episode_id: int = 0, encode=None) -> list[Episode]:
-    """The episodes `assembler` completes from one mission's inputs (the bag path and the live trainer)."""
+                         episode_id: int = 0, policy=None) -> list[Episode]:
+    """The episodes `assembler` completes from one mission's inputs (the bag path and the live trainer); an
+    ADR `policy` adds the encoder features its agents saw."""
     episodes = []
-    for record in transitions_from_inputs(inputs, config, episode_id, encode):
+    for record in transitions_from_inputs(inputs, config, episode_id, policy):
         episodes += assembler.add(record)
     return episodes

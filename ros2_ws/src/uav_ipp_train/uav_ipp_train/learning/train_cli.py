@@ -37,7 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     group = parser.add_argument_group('overrides of the preset')
     group.add_argument('--mission', dest='mission_path', help='mission YAML (default: the packaged paper setup)')
     group.add_argument('--scenarios', nargs='+', choices=tuple(SCENARIOS))
-    group.add_argument('--encoder', choices=('none', 'pca', 'ae', 'uae'))
+    group.add_argument('--encoder', choices=('none', 'pca', 'ae', 'uae', 'auto'),
+                       help='auto: measure the scenarios\' map complexity, apply the selection rule (docs/adr.md) and '
+                            'fly the encoder it picks; the choice and its evidence go into the run folder '
+                            '(encoder_choice.json) and every exported policy')
     group.add_argument('--encoder-path', help='encoder artifact (.npz from fit_encoder) for pca / ae / uae')
     group.add_argument('--cycles', type=int)
     group.add_argument('--lookahead', action=argparse.BooleanOptionalAction, default=None,

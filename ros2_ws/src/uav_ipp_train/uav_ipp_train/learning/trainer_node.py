@@ -60,8 +60,6 @@ class TrainerNode(Node):
         self.policy = ActorPolicy.load(args.init_policy)
         self.policy_source = args.init_policy
         self.critic_path = args.init_critic or None
-        self.encode = ((lambda channels: self.policy.encode_maps(channels[None])[0])
-                       if self.policy.uses_map_channels else None)
         write_dataset_info(args.output)
         self.assembler = EpisodeAssembler(run='trainer', source='live_trainer')
         self.inputs = MissionInputs(self.config.n_agents)
@@ -133,7 +131,7 @@ class TrainerNode(Node):
     def finish_mission(self, seed: int) -> None:
         """Rebuild, write and (every --every missions) learn."""
         config = self.config.replace(seed=seed)
-        episodes = episodes_from_inputs(self.inputs.per_uav, config, self.assembler, self.missions, self.encode)
+        episodes = episodes_from_inputs(self.inputs.per_uav, config, self.assembler, self.missions, self.policy)
         episodes += self.assembler.close('mission ended')
         self.missions += 1
         for episode in episodes:
@@ -176,8 +174,6 @@ class TrainerNode(Node):
         self.policy = ActorPolicy.load(path)          # the next round continues from the export
         self.policy_source = str(path)
         self.critic_path = critic_path
-        self.encode = ((lambda channels: self.policy.encode_maps(channels[None])[0])
-                       if self.policy.uses_map_channels else None)
         self.fresh = []
 
 

@@ -111,7 +111,7 @@ class TrainConfig:
     scenarios: tuple[str, ...] = PAPER_SCENARIOS
     reward_alpha: float = 22.0             # see the module doc: the IROS 2023 code's reward scale
     reward_beta: float = -0.5
-    encoder: str = 'none'                  # none | pca | ae | uae
+    encoder: str = 'none'                  # none | pca | ae | uae | auto (measured and chosen: adr/encoder_auto.py)
     encoder_path: str = ''                 # artifact for pca / ae / uae
     lookahead: bool = False                # the actor reads the lookahead planes (features.ACTOR_PLANES 7-12)
     imitation_cycles: int = 0              # first cycles clone greedy_weighted's decisions (lookahead only)
@@ -132,12 +132,12 @@ class TrainConfig:
     min_delta: float = 0.0
     checkpoint_every: int = 50
     threads: int = 2
-    encode_chunk: int = 16                 # UAVs per encoder call (bounds the full-resolution buffer)
+    encode_chunk: int = 256                # UAVs per encoder call
 
     def __post_init__(self):
-        if self.encoder not in ('none', 'pca', 'ae', 'uae'):
-            raise ValueError(f'encoder must be none, pca, ae or uae, got {self.encoder!r}')
-        if self.encoder != 'none' and not self.encoder_path:
+        if self.encoder not in ('none', 'pca', 'ae', 'uae', 'auto'):
+            raise ValueError(f'encoder must be none, pca, ae, uae or auto, got {self.encoder!r}')
+        if self.encoder not in ('none', 'auto') and not self.encoder_path:
             raise ValueError(f'encoder {self.encoder!r} needs encoder_path (an artifact from fit_encoder)')
         if not self.scenarios or self.n_envs < len(self.scenarios):
             raise ValueError(f'n_envs {self.n_envs} must give every scenario of {self.scenarios} a mission')
@@ -260,6 +260,15 @@ class Trainer:
         grid_shape = self.groups[0][1].grid.shape
 
         self.encoder_path, self.encoder_sha256, encoder = None, None, None
+        self.encoder_choice = None
+        if config.encoder == 'auto':  # measure the scenarios, apply the selection rule, fly what it picks
+            from uav_ipp_train.adr.encoder_auto import choose_training_encoder
+            choice = choose_training_encoder(self.base_mission, config.scenarios, self.run_dir, seed=config.seed,
+                                             progress=progress)
+            self.encoder_choice = choice.record
+            config = self.config = config.replace(encoder=choice.kind, encoder_path=choice.encoder_path)
+        elif (self.run_dir / 'encoder_choice.json').is_file():  # a resumed auto run: its config holds the choice
+            self.encoder_choice = json.loads((self.run_dir / 'encoder_choice.json').read_text())
         if config.encoder != 'none':
             self.encoder_path = self.run_dir / 'encoder.npz'
             source = Path(config.encoder_path)
@@ -427,6 +436,8 @@ class Trainer:
         """The current actor as a flying policy artifact (with its encoder next to it)."""
         info = {'train_config': self.config.to_dict(), 'mission': self.base_mission.to_dict(), 'cycle': self.cycle,
                 'validation': dict(scores), 'encoder_sha256': self.encoder_sha256}
+        if self.encoder_choice is not None:
+            info['encoder_choice'] = self.encoder_choice   # train --encoder auto: what was measured and chosen
         return save_policy(path, self.learner.actor, self.encoder_path, info)
 
     def checkpoint_state(self) -> dict:
