@@ -13,7 +13,7 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path):
               '--collect-missions', '40', '--threads', '1', '--smooth', '1', '--out', str(out), '--no-progress']
     assert experiments.main(common + ['--no-evaluation']) == 0
     for encoder in ('none', 'pca'):
-        run = out / 'runs' / f'strip_{encoder}'
+        run = out / 'runs' / f'strip_{encoder}_s0'
         config = json.loads((run / 'config.json').read_text())['train']
         assert (config['cycles'], config['encoder'], config['scenarios']) == (2, encoder, ['strip'])
         assert config['eps_anneal_cycles'] == 2          # smoke anneals over 50 of 40 cycles: the same share
@@ -22,7 +22,7 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path):
     assert (out / 'fig_strip.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     assert not (out / 'experiments.md').exists()
 
-    checkpoint = out / 'runs' / 'strip_pca' / 'checkpoint.pt'
+    checkpoint = out / 'runs' / 'strip_pca_s0' / 'checkpoint.pt'
     before = checkpoint.stat().st_mtime_ns
     assert experiments.main(common + ['--eval-missions', '2']) == 0
     assert checkpoint.stat().st_mtime_ns == before         # finished runs are reused, not retrained

@@ -17,14 +17,16 @@ For every scenario (default: the paper's three, ``strip`` / ``corner`` / ``middl
    file's reward (paper Eq. 1), as the ``evaluate`` CLI reports it.
 
 Writes ``OUT/experiments.md`` (table + figure list), ``OUT/evaluation.json``, ``OUT/fig_<scenario>.png``;
-runs under ``OUT/runs/<scenario>_<encoder>``, encoders under ``OUT/encoders``.
+runs under ``OUT/runs/<scenario>_<encoder>_s<seed>``, encoders under ``OUT/encoders``. ``--seeds`` trains every
+cell with several seeds (curves: mean and 95 % band across them; table: one row per seed); ``--ray auto`` runs
+one cell per Ray task on this machine, ``--ray ADDRESS`` on a cluster (`experiment_grid`), with the same results.
 
     experiments --preset smoke --out runs/experiments-smoke --eval-missions 5
-    experiments --preset default --cycles 300 --out runs/experiments --eval-missions 50
+    experiments --preset default --cycles 300 --out runs/experiments --eval-missions 50 --seeds 0 1 2 --ray auto
 
-Cost (bench/bench_training.py, default preset batch of 30 missions, 2 threads): a cycle takes ~1.1 s with
-``none`` and ~4.5 s with ``pca`` / ``ae`` (their full-resolution map channels dominate), so 300 cycles per
-run are ~6 + 23 + 23 min per scenario, ~2.6 h for all three, plus ~2 min per encoder fit and the table.
+Cost (bench/bench_training.py, default preset batch of 30 missions, 2 threads): a cycle takes about the same
+with every encoder now (2026-12-16: none 3.8 s, pca / ae 3.9 s on a busy day; their inputs are kept
+incrementally), so a run's cost is its cycles; a grid of 4 encoders x 4 scenarios x 3 seeds is 48 runs.
 """
 from __future__ import annotations
 
@@ -99,14 +101,30 @@ def read_history(run_dir: Path) -> dict[str, np.ndarray]:
     return {key: np.array([float(r[key]) for r in rows]) for key in ('cycle', *(k for k, _ in CURVES))}
 
 
-def plot_training_curves(scenario: str, histories: dict[str, dict], path: Path, smooth: int) -> Path:
-    """One figure per scenario: reward, Q and policy entropy over training cycles, a line per encoder."""
+def seed_band(runs: Sequence[dict], key: str, smooth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cycles, mean, 95 % half-width) of a curve over the seeds' runs (t interval; 0 for one run), each run
+    smoothed first and all cut to the shortest run."""
+    from scipy import stats
+    length = min(len(run['cycle']) for run in runs)
+    curves = np.stack([moving_average(run[key][:length], smooth) for run in runs])
+    half = np.zeros(length) if len(runs) < 2 else \
+        stats.t.ppf(0.975, len(runs) - 1) * curves.std(axis=0, ddof=1) / np.sqrt(len(runs))
+    return runs[0]['cycle'][:length], curves.mean(axis=0), half
+
+
+def plot_training_curves(scenario: str, histories: dict[str, list[dict]], path: Path, smooth: int) -> Path:
+    """One figure per scenario: reward, Q and policy entropy over training cycles, a line per encoder (the mean
+    over its seeds' runs) with a 95 % band across seeds."""
     from uav_ipp_train.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, len(CURVES), figsize=(15, 4))
     for ax, (key, label) in zip(axes, CURVES):
-        for encoder, history in histories.items():
-            ax.plot(history['cycle'], moving_average(history[key], smooth), label=encoder)
+        for encoder, runs in histories.items():
+            runs = runs if isinstance(runs, list) else [runs]
+            cycles, mean, half = seed_band(runs, key, smooth)
+            line, = ax.plot(cycles, mean, label=f'{encoder} ({len(runs)} seeds)' if len(runs) > 1 else encoder)
+            if len(runs) > 1:
+                ax.fill_between(cycles, mean - half, mean + half, color=line.get_color(), alpha=0.2)
         ax.set_xlabel('training cycle')
         ax.set_title(label)
         ax.grid(alpha=0.3)

@@ -11,6 +11,7 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table
+from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
     ENCODERS,
     encoder_artifact,
@@ -18,7 +19,6 @@ from uav_ipp_train.learning.experiments import (
     plot_training_curves,
     read_history,
     scenario_mission,
-    train_run,
 )
 from uav_ipp_train.learning.training import PRESETS
 
@@ -37,7 +37,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--collect-missions', type=int, default=300, help='rollouts per scenario for encoder maps')
     parser.add_argument('--fit-preset', default='cpu', help='encoder_fitting preset (cpu | paper)')
     parser.add_argument('--eval-missions', type=int, default=50, help='held-out missions per scenario and policy')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=int, default=0,
+                        help='seed of the encoder fits (and of the run with --seeds unset)')
+    parser.add_argument('--seeds', type=int, nargs='+', help='training seeds per cell (default: --seed); curves get '
+                        '95 %% bands across them, the table one row per seed')
+    parser.add_argument('--ray', default='', metavar='auto|ADDRESS',
+                        help='run one grid cell per Ray task: auto = a local Ray on this machine, ADDRESS = join a '
+                             'cluster (learning/experiment_grid.py); finished cells are reused either way')
     parser.add_argument('--threads', type=int, default=2)
     parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
     parser.add_argument('--egocentric-actor', action='store_true',
@@ -64,18 +70,26 @@ def main(argv: list[str] | None = None) -> int:
                                 actor=dataclasses.replace(preset.actor, egocentric=args.egocentric_actor),
                                 **shortened)
         encoder_dir = Path(args.encoder_dir) if args.encoder_dir else None
-        policies: dict[str, dict[str, Path]] = {}
-        figures = []
-        for scenario in args.scenarios:
-            histories = {}
+        seeds = args.seeds or [args.seed]
+        cells = []
+        for scenario in args.scenarios:   # encoders first (shared by a cell's seeds), then one cell per run
             for encoder in args.encoders:
                 path = '' if encoder == 'none' else str(encoder_artifact(
                     encoder, scenario, out, scenario_mission(base, scenario), collect_missions=args.collect_missions,
                     fit_preset=args.fit_preset, seed=args.seed, encoder_dir=encoder_dir, progress=progress))
-                config = preset.replace(scenarios=(scenario,), encoder=encoder, encoder_path=path)
-                run_dir = out / 'runs' / f'{scenario}_{encoder}'
-                policies.setdefault(scenario, {})[encoder] = train_run(run_dir, config, progress)
-                histories[encoder] = read_history(run_dir)
+                for seed in seeds:
+                    config = preset.replace(scenarios=(scenario,), encoder=encoder, encoder_path=path, seed=seed)
+                    cells.append(Cell(scenario, encoder, seed, out / 'runs' / f'{scenario}_{encoder}_s{seed}', config))
+        paths = run_cells(cells, args.ray, args.threads)
+        policies: dict[str, dict[str, Path]] = {}
+        figures = []
+        for scenario in args.scenarios:
+            histories = {}
+            for cell, path in zip(cells, paths):
+                if cell.scenario == scenario:
+                    label = cell.encoder if len(seeds) == 1 else f'{cell.encoder}-s{cell.seed}'
+                    policies.setdefault(scenario, {})[label] = Path(path)
+                    histories.setdefault(cell.encoder, []).append(read_history(cell.run_dir))
             figures.append(plot_training_curves(scenario, histories, out / f'fig_{scenario}.png', args.smooth))
         if args.no_evaluation:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
@@ -87,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     table = markdown_table(rows)
     report = ['# ADR experiments', '',
-              f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seed {args.seed}; '
+              f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seeds {seeds}; '
               f'{args.eval_missions} held-out missions per scenario and policy (reward: the mission file\'s Eq. 1).',
               '', '## Training curves (paper Figures 10-15: reward, Q, policy entropy per scenario)', '',
               *[f'- `{f.name}`' for f in figures], '', '## Evaluation', '', table,

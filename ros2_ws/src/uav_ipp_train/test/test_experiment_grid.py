@@ -1,0 +1,35 @@
+"""The experiment grid on a real Ray: a tiny grid (one scenario, one encoder, two seeds) run as Ray tasks gives
+the same runs and the same evaluation table as the serial path, and a re-run reuses the finished cells."""
+import csv
+import json
+
+import pytest
+
+from uav_ipp_train.learning import experiments_cli as experiments
+
+
+@pytest.mark.slow
+def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_path):
+    ray = pytest.importorskip('ray')
+    common = ['--preset', 'smoke', '--cycles', '2', '--scenarios', 'strip', '--encoders', 'none', '--seeds', '0', '1',
+              '--threads', '1', '--smooth', '1', '--eval-missions', '2', '--no-progress']
+    try:
+        assert experiments.main(common + ['--out', str(tmp_path / 'serial')]) == 0
+        assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto']) == 0
+        assert ray.is_initialized()
+        runs = tmp_path / 'ray' / 'runs'
+        stamps = {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')}
+        assert len(stamps) == 2
+        assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto']) == 0
+        assert {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')} == stamps   # reused, not retrained
+    finally:
+        ray.shutdown()
+    serial, distributed = (json.loads((tmp_path / name / 'evaluation.json').read_text()) for name in ('serial', 'ray'))
+    assert serial['rows'] == distributed['rows'] and serial['paired'] == distributed['paired']
+    assert {r['policy'] for r in serial['paired']} == {'coma-none-s0', 'coma-none-s1'}
+    for seed in (0, 1):   # every learning figure of every cycle equal; only the wall times may differ
+        histories = []
+        for name in ('serial', 'ray'):
+            with open(tmp_path / name / 'runs' / f'strip_none_s{seed}' / 'history.csv', newline='') as f:
+                histories.append([{k: v for k, v in row.items() if not k.endswith('_s')} for row in csv.DictReader(f)])
+        assert histories[0] == histories[1] and len(histories[0]) == 2
