@@ -56,13 +56,14 @@ PIP_ONLY = {
     'llvmlite': 'llvmlite',
     'pettingzoo': 'pettingzoo',
     'mcap': 'mcap',
+    'ray': 'ray',
 }
 # ROS packages (rclpy, launch, launch_ros, ament_index_python, *_msgs, rcl_interfaces, builtin_interfaces,
 # this workspace's packages) are imported under their package name, which is their key.
 
 # What only training uses: a UAV installs uav_ipp_agent alone, so the agent must not pull these in.
 TRAINING_ONLY_MODULES = ('sklearn', 'tensorboard', 'torch.utils.tensorboard', 'pettingzoo', 'gymnasium',
-                         'rosbags', 'mcap', 'mcap_ros2')
+                         'rosbags', 'mcap', 'mcap_ros2', 'ray')
 
 REQUIREMENTS = REPO / 'requirements' / 'python.txt'
 PIP_ONLY_HEADER = 'pip-only:'

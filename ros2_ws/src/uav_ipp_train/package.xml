@@ -35,6 +35,7 @@
   <!-- pip-only: Python libraries with no rosdep key (pip, pinned in requirements/python.txt):
        pettingzoo
        mcap
+       ray
   -->
 
   <test_depend>python3-pytest</test_depend>
