@@ -65,7 +65,7 @@ from .ros_messages import (
     stamp_ns,
     time_msg,
 )
-from .team_auth import FRAME_DIGEST_BYTES, TeamAuth, TeamKeyError, frame_digest, pose_bytes
+from .team_auth import FRAME_DIGEST_BYTES, TeamKeyError, frame_digest, node_team_auth, pose_bytes
 from .waypoint_cycle import CycleConfig, CycleState, WaypointCycle
 
 LOG_BURST = 10  # rejection log lines per counter and second (all are counted)
@@ -144,7 +144,8 @@ class AgentNode(Node):
             raise StartupError(f"mode {self.mode!r} is not 'lockstep' or 'drivers'")
         self.drivers = self.mode == 'drivers'
         try:
-            self.auth = TeamAuth.from_file(p['team_key_file'])
+            self.auth = node_team_auth(p['team_key_file'], self.get_logger(),
+                                       'forged packets and mission state cannot be told apart')
         except TeamKeyError as error:
             raise StartupError(str(error)) from error
         try:
@@ -206,8 +207,6 @@ class AgentNode(Node):
         self.get_logger().info(f'uav{self.uav_id}: planner {self.planner_name}{policy}, team of '
                                f'{self.mission.n_agents}, budget {self.mission.budget}, {self.mode} mode, '
                                + ('team messages signed' if self.auth.enabled else 'UNAUTHENTICATED'))
-        if not self.auth.enabled:
-            self.get_logger().error(f'{UNAUTHENTICATED_WARNING} (pass -p team_key_file:=...)')
 
     # ---- inputs ---------------------------------------------------------------------------------
     def _rejected(self, rejection: Rejected):

@@ -173,3 +173,12 @@ class TeamAuth:
         if len(tag) != TAG_BYTES or not hmac.compare_digest(tag, self.tag(msg)):
             return f'{type(msg).__name__} with a wrong team tag (forged, altered or another team\'s key)'
         return ''
+
+
+def node_team_auth(path: str, logger, exposed: str) -> TeamAuth:
+    """A node's TeamAuth from its team_key_file parameter; without a key, an error line saying what is exposed
+    (`exposed`, e.g. 'the relay forwards forged packets'). TeamKeyError for a file that is not a usable key."""
+    auth = TeamAuth.from_file(path)
+    if not auth.enabled:
+        logger.error(f'UNAUTHENTICATED: no team_key_file, {exposed} (pass -p team_key_file:=...)')
+    return auth

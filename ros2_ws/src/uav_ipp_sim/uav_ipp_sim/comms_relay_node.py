@@ -46,7 +46,7 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
-from uav_ipp_agent.team_auth import TeamAuth, TeamKeyError
+from uav_ipp_agent.team_auth import TeamKeyError, node_team_auth
 
 from .comms_model import CommsModel
 from .world import mission_rngs, relay_drop_rng
@@ -111,12 +111,10 @@ class CommsRelayNode(Node):
                        'late': 0, 'not_live': 0, 'spoofed': 0, 'malformed': 0, 'unauthenticated': 0, 'rounds': 0,
                        'rounds_timed_out': 0}
         try:
-            self.auth = TeamAuth.from_file(p['team_key_file'])
+            self.auth = node_team_auth(p['team_key_file'], self.get_logger(),
+                                       'the relay forwards forged packets and obeys forged mission state')
         except TeamKeyError as error:
             raise MissionConfigError(str(error)) from error
-        if not self.auth.enabled:
-            self.get_logger().error('UNAUTHENTICATED: no team_key_file, the relay forwards forged packets and '
-                                    'obeys forged mission state (pass -p team_key_file:=...)')
         self.packet_bytes: list[int] = []
         self.step_bytes: dict[int, int] = {}
         self.record_written = False

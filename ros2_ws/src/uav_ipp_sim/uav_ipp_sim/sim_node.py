@@ -78,7 +78,7 @@ from uav_ipp_agent.ros_messages import (
     stamp_ns,
     time_msg,
 )
-from uav_ipp_agent.team_auth import FRAME_DIGEST_BYTES, TeamAuth, TeamKeyError, frame_digest, pose_bytes
+from uav_ipp_agent.team_auth import FRAME_DIGEST_BYTES, TeamKeyError, frame_digest, node_team_auth, pose_bytes
 
 from .driver_world import DriverConfig, DriverWorld
 from .kinematics import KinematicLimits
@@ -163,12 +163,10 @@ class SimNodeBase(Node):
         self.unauthenticated = 0
         self._log_time: dict[str, float] = {}
         try:
-            self.auth = TeamAuth.from_file(p['team_key_file'])
+            self.auth = node_team_auth(p['team_key_file'], self.get_logger(),
+                                       'any node on the domain can forge agent statuses and goals')
         except TeamKeyError as error:
             raise MissionConfigError(str(error)) from error
-        if not self.auth.enabled:
-            self.get_logger().error('UNAUTHENTICATED: no team_key_file, any node on the domain can forge agent '
-                                    'statuses and goals (pass -p team_key_file:=...)')
 
     def _create_interfaces(self, sensor_qos, truth, interest):
         n = self.mission.n_agents
