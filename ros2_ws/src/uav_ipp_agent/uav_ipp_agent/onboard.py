@@ -207,6 +207,9 @@ class OnboardAgent:
         size = getattr(decider, 'encoder_input_size', None)
         if size:  # an ADR actor: keep its encoder's input resolution up to date as measurements land
             self.belief.stack.enable_area(size)
+            # compile the area kernel now, before the node reports ready, not in the first step's goal timeout
+            n = config.n_agents
+            self.belief.stack.area_channels(0, np.zeros(4, np.int64), np.zeros((n, 4), np.int64), np.zeros(n, bool))
         self.lattice_tolerance = lattice_tolerance
         self.max_patches = max_patches
         self.future_steps = future_steps
