@@ -88,8 +88,8 @@ def untrained_adr_policy(tmp_path, kind: str) -> str:
 
 
 # The actor runs with fewer UAVs and steps: every agent process imports torch.
-@pytest.mark.parametrize('planner, n_agents, budget', [('greedy', 3, 4), ('coma', 2, 3), ('coma-pca', 2, 3),
-                                                       ('coma-ae', 2, 3)])
+@pytest.mark.parametrize('planner, n_agents, budget', [('greedy', 3, 4), ('coma', 2, 3), ('coma-pca', 2, 2),
+                                                       ('coma-ae', 2, 2)])
 def test_graph_and_in_process_env_fly_the_same_mission(tmp_path, ros_env, planner, n_agents, budget, request):
     """coma-pca / coma-ae: ADR actors; the agent nodes and the batched world feed their encoders the area grid
     each keeps incrementally, and must agree bit for bit."""

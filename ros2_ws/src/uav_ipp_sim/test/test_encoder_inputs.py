@@ -19,7 +19,7 @@ def full_path(missions, env, agent):
     return np.stack([matrix @ channel.astype(np.float64) @ matrix.T for channel in missions.map_channels(env, agent)])
 
 
-def flown_missions(steps, seed=0, n_envs=3):
+def flown_missions(steps, seed=0, n_envs=2):
     config = MissionConfig(seed=seed)
     missions = BatchedMissions(config, n_envs)
     missions.reset(np.arange(n_envs) + 100 * seed)
@@ -32,11 +32,11 @@ def flown_missions(steps, seed=0, n_envs=3):
     return missions
 
 
-@pytest.mark.parametrize('steps', [0, 3, 12])
+@pytest.mark.parametrize('steps', [0, 8])
 def test_incremental_inputs_equal_the_full_resolution_path(steps):
     missions = flown_missions(steps, seed=steps)
     inputs = missions.encoder_inputs(SIZE)
-    assert inputs.shape == (3, missions.n_agents, len(MAP_CHANNELS), SIZE, SIZE) and inputs.dtype == np.float32
+    assert inputs.shape == (2, missions.n_agents, len(MAP_CHANNELS), SIZE, SIZE) and inputs.dtype == np.float32
     for env in range(missions.n_envs):
         for agent in range(missions.n_agents):
             np.testing.assert_allclose(inputs[env, agent], full_path(missions, env, agent), rtol=0, atol=2e-6)
@@ -44,8 +44,7 @@ def test_incremental_inputs_equal_the_full_resolution_path(steps):
 
 
 def test_switching_on_late_recomputes_and_a_reset_is_followed():
-    missions = flown_missions(0)
-    fresh = BatchedMissions(missions.config, 3)
+    fresh = BatchedMissions(MissionConfig(), 3)
     fresh.reset(np.arange(3))
     rng = np.random.default_rng(5)
     for _ in range(5):

@@ -1,8 +1,10 @@
 """train --encoder auto: the scenarios' complexity is measured on held-out missions, the documented rule picks the
 encoder, the trainer flies it, and the choice with its evidence is recorded in the run and every exported policy."""
 import json
+import shutil
 
 import numpy as np
+import pytest
 
 from uav_ipp_agent.actor import ActorPolicy
 from uav_ipp_agent.mission import MissionConfig
@@ -15,8 +17,14 @@ def small_mission():
     return MissionConfig(n_agents=2, budget=6)
 
 
-def test_auto_measures_chooses_by_the_rule_and_records_the_evidence(tmp_path):
-    choice = choose_training_encoder(small_mission(), ('strip',), tmp_path, n_missions=64, maps_per_mission=4)
+@pytest.fixture(scope='module')
+def chosen(tmp_path_factory):
+    folder = tmp_path_factory.mktemp('auto')
+    return folder, choose_training_encoder(small_mission(), ('strip',), folder, n_missions=32, maps_per_mission=8)
+
+
+def test_auto_measures_chooses_by_the_rule_and_records_the_evidence(chosen):
+    tmp_path, choice = chosen
     record = json.loads((tmp_path / CHOICE_FILE).read_text())
     assert record['kind'] == choice.kind and record['n_fit_maps'] == record['n_heldout_maps'] == 128
     numbers = record['choice']['complexity']
@@ -30,7 +38,10 @@ def test_auto_measures_chooses_by_the_rule_and_records_the_evidence(tmp_path):
     assert reused.record == record
 
 
-def test_the_trainer_flies_the_auto_choice_and_exports_it(tmp_path):
+def test_the_trainer_flies_the_auto_choice_and_exports_it(tmp_path, chosen):
+    for name in (CHOICE_FILE, 'encoder_auto.npz'):   # the measured choice, as a resumed auto run finds it
+        if (chosen[0] / name).exists():
+            shutil.copy(chosen[0] / name, tmp_path / name)
     config = PRESETS['smoke'].replace(encoder='auto', n_envs=2, episodes_per_cycle=2, cycles=1, eval_missions=2,
                                       scenarios=('strip',))
     trainer = Trainer(config, tmp_path, tensorboard=False, mission=small_mission())

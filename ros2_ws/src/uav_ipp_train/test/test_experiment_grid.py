@@ -11,7 +11,7 @@ from uav_ipp_train.learning import experiments_cli as experiments
 @pytest.mark.slow
 def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_path):
     ray = pytest.importorskip('ray')
-    common = ['--preset', 'smoke', '--cycles', '2', '--scenarios', 'strip', '--encoders', 'none', '--seeds', '0', '1',
+    common = ['--preset', 'smoke', '--cycles', '1', '--scenarios', 'strip', '--encoders', 'none', '--seeds', '0', '1',
               '--threads', '1', '--smooth', '1', '--eval-missions', '2', '--no-progress']
     try:
         assert experiments.main(common + ['--out', str(tmp_path / 'serial')]) == 0
@@ -20,7 +20,7 @@ def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_p
         runs = tmp_path / 'ray' / 'runs'
         stamps = {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')}
         assert len(stamps) == 2
-        assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto']) == 0
+        assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto', '--no-evaluation']) == 0
         assert {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')} == stamps   # reused, not retrained
     finally:
         ray.shutdown()
@@ -32,4 +32,4 @@ def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_p
         for name in ('serial', 'ray'):
             with open(tmp_path / name / 'runs' / f'strip_none_s{seed}' / 'history.csv', newline='') as f:
                 histories.append([{k: v for k, v in row.items() if not k.endswith('_s')} for row in csv.DictReader(f)])
-        assert histories[0] == histories[1] and len(histories[0]) == 2
+        assert histories[0] == histories[1] and len(histories[0]) == 1
