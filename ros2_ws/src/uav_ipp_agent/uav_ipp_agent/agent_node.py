@@ -445,7 +445,9 @@ class AgentNode(Node):
             return
         goal = pose_stamped(decision.goal_position, now)
         self.goal_pub.publish(goal)
-        self.last_action = decision.action
+        # boxed in (no move allowed), the goal is the own node: say so, the sim flies what the status names
+        self.last_action = AgentStatus.ACTION_HOLD if np.array_equal(decision.goal_node, self.core.node) \
+            else decision.action
         self.state = AgentStatus.STATE_FLYING
         if time.monotonic() - self._last_map_wall >= self.map_period:
             self.publish_map()

@@ -343,7 +343,7 @@ class SimNode(SimNodeBase):
             self.ready[i] = True
         if (self.auth.enabled and self.phase == RUNNING and msg.state == AgentStatus.STATE_FLYING
                 and msg.mission_step == self.world.step):
-            self.confirmed[i] = int(msg.last_action)
+            self.confirmed[i] = HOLD if msg.last_action == AgentStatus.ACTION_HOLD else int(msg.last_action)
             self._take_confirmed(i)
         if msg.state == AgentStatus.STATE_DONE and msg.mission_step == self.mission.budget:
             self.done[i] = True
