@@ -18,9 +18,9 @@ uint32 mission_step
 uint16 remaining_budget
 # Planner in use: "coma", "greedy", "lawnmower" or "random".
 string planner
-# Last action index sent (0 E, 1 S, 2 W, 3 N, 4 up, 5 down; ACTION_HOLD = boxed in, its goal is its own node;
-# 255 = none yet). The lock-step sim flies a goal only when this (signed) names it.
-uint8 ACTION_HOLD = 254
+uint8 ACTION_HOLD = 254      # last_action of a boxed-in UAV: no move allowed, its goal is its own node
+# Last action index sent (0 E, 1 S, 2 W, 3 N, 4 up, 5 down; ACTION_HOLD; 255 = none yet). The lock-step sim
+# flies a goal only when this (signed) names it.
 uint8 last_action
 # Mean binary entropy of the agent's own belief map (nats per cell, 0 .. ln 2).
 float32 map_entropy
