@@ -5,7 +5,8 @@
   in a fresh spawned process so its peak RSS (VmHWM) is its own.
 * Actor decision latency per UAV on 1 thread, as the agent node decides: actor planes of one UAV
   (features.actor_planes) + its encoder inputs from the incrementally kept area grid
-  (BeliefStack.area_channels) and the encoder (pca / ae only) + the actor forward + the masked choice.
+  (BeliefStack.area_channels) and the encoder (pca / ae only) + the actor forward + the masked choice
+  (actor_inference's kernels; the same forward through torch is timed beside it, `..._through_torch`).
   The full-resolution path the encoders had before (features.map_channels, then the encoder's own
   downsampling) is timed beside it as `map_channels` / `decision_<kind>_full_resolution`.
 * Targets (issue 15): cycle <= 1.25 x none, decision <= 1 ms p50, peak RSS <= 500 MiB, for every encoder.
@@ -92,7 +93,14 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
     """Per-UAV decision seconds on 1 thread, interleaved over encoders so shared-machine load hits all alike."""
     import torch
 
-    from uav_ipp_agent.actor import ActorArchitecture, ActorInputSpec, ActorNetwork, ActorPolicy
+    from uav_ipp_agent.actor import (
+        ActorArchitecture,
+        ActorInputSpec,
+        ActorNetwork,
+        ActorPolicy,
+        actor_inputs,
+        bounded_policy,
+    )
     from uav_ipp_agent.encoders import load_encoder
     from uav_ipp_agent.features import actor_planes
     from uav_ipp_agent.mission import load_mission
@@ -136,8 +144,16 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
                         else policy.encode_inputs(encoder_inputs_of_one_uav()[None]))
         return policy.act(planes, mask, features)
 
+    fixed_planes = planes_of_one_uav()
+
+    def torch_forward(policy):       # what deciding cost before actor_inference: the torch network
+        with torch.no_grad():
+            return bounded_policy(policy.network(*actor_inputs(policy.spec, fixed_planes)), mask, 0.0).numpy()
+
     parts = {'planes': planes_of_one_uav, 'lookahead': lookahead_of_one_uav,
-             'map_channels': lambda: missions.map_channels(0, agent), 'encoder_inputs': encoder_inputs_of_one_uav}
+             'map_channels': lambda: missions.map_channels(0, agent), 'encoder_inputs': encoder_inputs_of_one_uav,
+             'forward': lambda: policies['none'].probabilities(fixed_planes, mask),
+             'forward_torch': lambda: torch_forward(policies['none'])}
     functions = {f'decision_{kind}': (lambda p=p: decide(p)) for kind, p in policies.items()}
     functions.update({f'decision_{kind}_full_resolution': (lambda p=p: decide(p, True))
                       for kind, p in policies.items() if p.uses_map_channels})
@@ -178,7 +194,9 @@ def main(argv=None) -> int:
             figures['encoders'][kind]['decision_full_resolution_ms'] = latency[f'decision_{kind}_full_resolution']
     figures['decision_parts_ms'] = {'actor_planes': latency['planes'], 'lookahead_gains': latency['lookahead'],
                                     'map_channels_full_resolution': latency['map_channels'],
-                                    'encoder_inputs': latency['encoder_inputs']}
+                                    'encoder_inputs': latency['encoder_inputs'],
+                                    'actor_forward_and_policy': latency['forward'],
+                                    'actor_forward_and_policy_through_torch': latency['forward_torch']}
     base = figures['encoders']['none']
     for kind in ENCODERS:
         entry = figures['encoders'][kind]

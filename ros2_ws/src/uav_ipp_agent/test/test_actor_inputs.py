@@ -1,13 +1,18 @@
 """What the actor reads: the lookahead planes for a lookahead policy, planes 0-6 only for a policy
-trained before they existed (artifacts without the 'lookahead' entry still load and decide the same)."""
+trained before they existed (artifacts without the 'lookahead' entry still load and decide the same);
+and that deciding without torch (`actor_inference`) computes what the torch network computes."""
 import numpy as np
+import pytest
 import torch
 
 from uav_ipp_agent.actor import (
     POLICY_FORMAT_VERSION,
+    ActorArchitecture,
     ActorInputSpec,
     ActorNetwork,
     ActorPolicy,
+    actor_inputs,
+    bounded_policy,
     read_policy_artifact,
     save_policy,
     state_dict_sha256,
@@ -54,3 +59,69 @@ def test_a_lookahead_policy_reads_the_move_gains_and_round_trips(tmp_path):
     np.testing.assert_array_equal(policy.act(planes, masks), np.where(masks, gains, -1).argmax(axis=1))
     np.testing.assert_allclose(policy.probabilities(planes, masks),
                                ActorPolicy(network).probabilities(planes, masks), rtol=1e-6)
+
+
+# ---- deciding without torch -------------------------------------------------------------------------
+
+def _positions(rng, n):
+    """Egocentric position planes of UAVs anywhere on the grid, the window -1 off the area (features)."""
+    planes = np.zeros((n, 11, 11), np.float32)
+    for b in range(n):
+        ix, iy = rng.integers(0, 11, 2)
+        rows, cols = np.arange(11) + iy - 5, np.arange(11) + ix - 5
+        inside = ((rows >= 0) & (rows < 11))[:, None] & ((cols >= 0) & (cols < 11))[None, :]
+        planes[b] = np.where(inside, 0.0, -1.0)
+        planes[b, 5, 5] = rng.integers(1, 4) / 3
+    return planes
+
+
+class _FakeEncoder:
+    def __init__(self, kind, shape):
+        self.kind, self.output_shape = kind, shape
+
+
+@pytest.mark.parametrize('kind,shape,egocentric,lookahead', [
+    ('none', (), True, True), ('none', (), False, False), ('pca', (4, 11, 11), True, True), ('ae', (64,), True, False)])
+def test_torch_free_decisions_compute_what_the_torch_network_computes(kind, shape, egocentric, lookahead):
+    torch.manual_seed(3)
+    encoder = None if kind == 'none' else _FakeEncoder(kind, shape)
+    spec = ActorInputSpec.for_encoder(encoder, lookahead=lookahead)
+    network = ActorNetwork(spec, ActorArchitecture(conv_channels=(8, 16, 8), conv_strides=(1, 2, 1),
+                                                   hidden=(32, 16), egocentric=egocentric)).eval()
+    policy = ActorPolicy(network, encoder)
+    rng = np.random.default_rng(4)
+    for n in (1, 9):
+        planes = _planes(rng, n)
+        planes[:, 2] = _positions(rng, n)
+        features = None if kind == 'none' else rng.normal(size=(n, *shape)).astype(np.float32)
+        masks = rng.random((n, 6)) < 0.7
+        masks[0] = False                                    # a boxed-in UAV: the policy treats all as allowed
+        with torch.no_grad():
+            logits = network(*actor_inputs(spec, planes, features))
+            for eps in (0.0, 0.2):
+                expected = bounded_policy(logits, masks, eps).double().numpy()
+                np.testing.assert_allclose(policy.probabilities(planes, masks, features, eps), expected,
+                                           rtol=2e-5, atol=1e-7)
+        np.testing.assert_array_equal(policy.act(planes, masks, features), expected.argmax(axis=1))
+
+
+def test_torch_free_decisions_follow_every_weight_update():
+    torch.manual_seed(5)
+    network = ActorNetwork(ActorInputSpec(lookahead=True))
+    policy = ActorPolicy(network)
+    rng = np.random.default_rng(6)
+    planes, masks = _planes(rng, 4), np.ones((4, 6), bool)
+    before = policy.probabilities(planes, masks)
+    optimizer = torch.optim.SGD(network.parameters(), lr=0.5)
+    loss = network(*actor_inputs(network.spec, planes)).pow(2).sum()
+    loss.backward()
+    optimizer.step()                                      # in place, as the learner updates the actor
+    after = policy.probabilities(planes, masks)
+    assert not np.allclose(before, after)
+    with torch.no_grad():
+        expected = bounded_policy(network(*actor_inputs(network.spec, planes)), masks, 0.0).double().numpy()
+    np.testing.assert_allclose(after, expected, rtol=2e-5, atol=1e-7)
+    network.load_state_dict(ActorNetwork(ActorInputSpec(lookahead=True)).state_dict())
+    with torch.no_grad():
+        expected = bounded_policy(network(*actor_inputs(network.spec, planes)), masks, 0.0).double().numpy()
+    np.testing.assert_allclose(policy.probabilities(planes, masks), expected, rtol=2e-5, atol=1e-7)

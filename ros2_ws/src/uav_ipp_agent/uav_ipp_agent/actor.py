@@ -14,12 +14,18 @@ trunk and joins the flattened conv features before the MLP head. A ``lookahead``
 6 lookahead planes (the expected gain of each move, what greedy maximizes) as a vector: the gains and
 the gains over their maximum join the head's input, and the relative gains, times one learned scale
 (`ActorArchitecture.lookahead_init_scale` at initialization), are added to the logits: at 20 an untrained
-actor already flies about as well as greedy_weighted, and learning starts from there. Policies without it (trained before the planes existed,
-e.g. the format's first shipped policy) ignore planes 7-12.
+actor already flies about as well as greedy_weighted, and learning starts from there. Policies without it
+(trained before the planes existed, e.g. the format's first shipped policy) ignore planes 7-12.
 
 Policy (`bounded_policy`): masked softmax over the allowed actions, mixed with a uniform distribution
 over them, ``(1 - eps) softmax + eps / |A_valid|``; in flight ``eps = 0`` and the UAV takes the most
 probable allowed action (``greedy``) or samples.
+
+Deciding (`ActorPolicy.probabilities`: the agent node, the in-process env and training's collection) runs
+the network through the `actor_inference` kernels on a channels-last copy of the parameters
+(`inference_logits`): through torch a one-UAV forward costs ~0.9 ms of per-operator overhead for ~0.5 M
+multiply-adds. Gradients (the learner) go through `ActorNetwork.forward`; `test_actor_inputs.py` checks the
+two agree to float32 rounding on every input kind.
 
 Artifact (`save_policy` / `ActorPolicy.load`): one ``.pt`` file holding only tensors and plain Python
 values, loaded with ``torch.load(weights_only=True)`` (no pickled code runs); it records the network
@@ -42,6 +48,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import actor_inference
 from .atomic_files import atomic_write
 from .encoders import MapEncoder, library_versions, load_encoder
 from .features import ACTOR_PLANES, LOOKAHEAD_PLANES, MAP_PLANES
@@ -133,10 +140,10 @@ def _conv_out(size: int, kernel: int, stride: int) -> int:
     return (size + 2 * (kernel // 2) - kernel) // stride + 1
 
 
-def grid_position(position_plane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def grid_position(position_plane):
     """(row, col) = (iy, ix) of each UAV on the planning grid from its egocentric position plane (a)
-    ``(B, Bh, Bw)``: the window is centred on the UAV and is -1 off the area, so the off-area cells on the
-    centre row / column tell how far the UAV is from each border."""
+    ``(B, Bh, Bw)`` (torch or numpy): the window is centred on the UAV and is -1 off the area, so the
+    off-area cells on the centre row / column tell how far the UAV is from each border."""
     bh, bw = position_plane.shape[-2:]
     cy, cx = bh // 2, bw // 2
     outside = position_plane < -0.5
@@ -186,6 +193,8 @@ class ActorNetwork(nn.Module):
         self.head = nn.Sequential(*head)
         if spec.lookahead:
             self.lookahead_scale = nn.Parameter(torch.tensor(float(architecture.lookahead_init_scale)))
+        self.trunk_output_shape = (c_in, h, w)
+        self.inference_layout = _InferenceLayout(self)
 
     def forward(self, spatial: torch.Tensor, vector: torch.Tensor | None = None,
                 lookahead: torch.Tensor | None = None) -> torch.Tensor:
@@ -203,24 +212,108 @@ class ActorNetwork(nn.Module):
 
 
 def actor_inputs(spec: ActorInputSpec, planes, map_features=None) -> tuple:
-    """(spatial, vector, lookahead) network inputs from actor planes ``(B, 13, Bh, Bw)`` and encoder features
-    ``(B, ...)``; vector and lookahead are None where the policy does not read them."""
+    """(spatial, vector, lookahead) network inputs (torch) from actor planes ``(B, 13, Bh, Bw)`` and encoder
+    features ``(B, ...)``; vector and lookahead are None where the policy does not read them."""
     planes = torch.as_tensor(planes, dtype=torch.float32)
-    if planes.dim() != 4 or planes.shape[1] != len(ACTOR_PLANES) or tuple(planes.shape[2:]) != spec.grid_shape:
+    features = None if map_features is None else torch.as_tensor(map_features, dtype=torch.float32)
+    return _split_inputs(spec, planes, features, torch.cat)
+
+
+def _split_inputs(spec: ActorInputSpec, planes, features, concatenate) -> tuple:
+    """`actor_inputs` for float32 torch tensors or numpy arrays (``concatenate``: torch.cat / np.concatenate)."""
+    if planes.ndim != 4 or planes.shape[1] != len(ACTOR_PLANES) or tuple(planes.shape[2:]) != spec.grid_shape:
         raise ValueError(f'actor planes must be (B, {len(ACTOR_PLANES)}, {spec.grid_shape[0]}, {spec.grid_shape[1]}),'
                          f' got {tuple(planes.shape)}')
     lookahead = planes[:, LOOKAHEAD_PLANES, 0, 0] if spec.lookahead else None
     if spec.encoder_kind == 'none':
         return planes[:, :BASE_PLANES], None, lookahead
-    if map_features is None:
+    if features is None:
         raise ValueError(f'this policy uses the {spec.encoder_kind!r} encoder: pass its map features')
-    features = torch.as_tensor(map_features, dtype=torch.float32)
     if tuple(features.shape) != (planes.shape[0], *spec.encoder_output_shape):
         raise ValueError(f'map features must be (B={planes.shape[0]}, {", ".join(map(str, spec.encoder_output_shape))})'
                          f', got {tuple(features.shape)}')
     if spec.spatial_encoder:
-        return torch.cat([planes[:, :KEPT_PLANES], features], dim=1), None, lookahead
-    return planes[:, :KEPT_PLANES], features.flatten(1), lookahead
+        return concatenate([planes[:, :KEPT_PLANES], features], 1), None, lookahead
+    return planes[:, :KEPT_PLANES], features.reshape(features.shape[0], -1), lookahead
+
+
+# ---- inference without torch (module doc: why) ---------------------------------------------------
+
+class _InferenceLayout:
+    """The network's parameters laid out for the `actor_inference` kernels, rebuilt whenever one changes (an
+    optimizer step and `load_state_dict` write in place and bump the tensor's version counter)."""
+
+    def __init__(self, network: 'ActorNetwork'):
+        self._parameters = list(network.parameters())
+        self._key = None
+        self.trunk: list[tuple] = []
+        self.head: list[tuple] = []
+        self.lookahead_scale = np.float32(0.0)
+
+    def of(self, network: 'ActorNetwork') -> '_InferenceLayout':
+        key = tuple(p._version for p in self._parameters)
+        if key != self._key:
+            self._build(network)
+            self._key = key
+        return self
+
+    def _build(self, network: 'ActorNetwork') -> None:
+        def following_relu(layers, i):
+            return i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
+
+        trunk, shape = list(network.trunk), None
+        self.trunk = []
+        for i, layer in enumerate(trunk):
+            if isinstance(layer, nn.Conv2d):
+                weight = layer.weight.detach().numpy().transpose(2, 3, 1, 0)          # (k, k, C_in, C_out)
+                self.trunk.append((np.ascontiguousarray(weight.reshape(-1, weight.shape[3])), _bias(layer),
+                                   layer.kernel_size[0], layer.stride[0], layer.padding[0], following_relu(trunk, i)))
+            elif not isinstance(layer, (nn.ReLU, nn.Flatten)):
+                raise TypeError(f'no torch-free inference for trunk layer {type(layer).__name__}')
+        shape = network.trunk_output_shape                                              # (C, H, W)
+        head = list(network.head)
+        self.head = []
+        for i, layer in enumerate(head):
+            if isinstance(layer, nn.Linear):
+                weight = layer.weight.detach().numpy().T                                  # (D_in, D_out)
+                if not self.head:   # the kernels flatten channels-last; torch flattened (C, H, W)
+                    n_flat = int(np.prod(shape))
+                    flat = weight[:n_flat].reshape(*shape, -1).transpose(1, 2, 0, 3).reshape(n_flat, -1)
+                    weight = np.concatenate([flat, weight[n_flat:]])
+                self.head.append((np.ascontiguousarray(weight), _bias(layer), following_relu(head, i)))
+            elif not isinstance(layer, nn.ReLU):
+                raise TypeError(f'no torch-free inference for head layer {type(layer).__name__}')
+        if network.spec.lookahead:
+            self.lookahead_scale = np.float32(network.lookahead_scale.item())
+
+
+def _bias(layer: nn.Module) -> np.ndarray:
+    n_out = layer.weight.shape[0]
+    return np.zeros(n_out, np.float32) if layer.bias is None else layer.bias.detach().numpy().copy()
+
+
+def inference_logits(network: 'ActorNetwork', spatial, vector=None, lookahead=None) -> np.ndarray:
+    """``network.forward`` without torch (`actor_inference` kernels): float32 logits ``(B, n_actions)``."""
+    layout = network.inference_layout.of(network)
+    x = actor_inference.trunk_input(np.ascontiguousarray(spatial, dtype=np.float32), network.egocentric)
+    for weight, bias, k, stride, pad, relu in layout.trunk:
+        x = actor_inference.conv2d_nhwc(x, weight, bias, k, stride, pad, relu)
+    parts = [x.reshape(x.shape[0], -1)]
+    if vector is not None:
+        parts.append(np.asarray(vector, dtype=np.float32).reshape(x.shape[0], -1))
+    relative = None
+    if network.spec.lookahead:
+        if lookahead is None:
+            raise ValueError('this policy reads the lookahead planes: pass the move gains')
+        lookahead = np.ascontiguousarray(lookahead, dtype=np.float32)
+        relative = actor_inference.relative_gains(lookahead)
+        parts += [lookahead, relative]
+    x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+    for weight, bias, relu in layout.head:
+        x = actor_inference.linear(x, weight, bias, relu)
+    if relative is not None:
+        x += layout.lookahead_scale * relative
+    return x
 
 
 # ---- the bounded masked policy -------------------------------------------------------------------
@@ -295,11 +388,11 @@ class ActorPolicy:
         return self.encoder.encode(np.asarray(map_channels, dtype=np.float32))
 
     def probabilities(self, planes, masks, map_features=None, eps: float = 0.0) -> np.ndarray:
-        """``(B, A)`` bounded masked policy (float64, rows sum to 1)."""
-        with torch.no_grad():
-            logits = self.network(*actor_inputs(self.spec, planes, map_features))
-            probs = bounded_policy(logits, masks, eps)
-        return probs.double().numpy()
+        """``(B, A)`` bounded masked policy (float64, rows sum to 1), computed in numpy (module doc)."""
+        features = None if map_features is None else np.asarray(map_features, dtype=np.float32)
+        inputs = _split_inputs(self.spec, np.asarray(planes, dtype=np.float32), features, np.concatenate)
+        masks = np.ascontiguousarray(masks, dtype=np.bool_).reshape(-1, self.spec.n_actions)
+        return actor_inference.bounded_policy(inference_logits(self.network, *inputs), masks, float(eps))
 
     def act(self, planes, masks, map_features=None, *, greedy: bool = True, rng: np.random.Generator | None = None,
             eps: float = 0.0) -> np.ndarray:

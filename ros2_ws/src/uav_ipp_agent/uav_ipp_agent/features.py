@@ -42,6 +42,7 @@ ACTOR_PLANES = ('agent_id', 'budget', 'position', 'map_probability', 'map_weight
                 'lookahead_N', 'lookahead_up', 'lookahead_down')
 MAP_PLANES = slice(3, 7)  # the planes an ADR encoder computes from full-resolution map channels
 LOOKAHEAD_PLANES = slice(7, 13)
+LOOKAHEAD_START = LOOKAHEAD_PLANES.start
 MAP_CHANNELS = ('probability', 'weighted_entropy', 'measurement_weighted_entropy', 'footprints')
 CRITIC_PLANES = ('budget', 'positions', 'global_probability', 'global_weighted_entropy', 'all_footprints')
 
@@ -94,27 +95,65 @@ def actor_planes(grid: PlanningGrid, agent_ids, n_agents: int, remaining, budget
     own_bounds: (A, 4) its current footprint; team_bounds: (A, N, 4) the teammates' footprints;
     lookahead: (A, 6) normalized expected gain of each move (`planners.LookaheadGains.normalized`).
     """
-    agent_ids = np.asarray(agent_ids)
-    nodes = np.asarray(nodes, dtype=np.int64)
-    team_nodes = np.asarray(team_nodes, dtype=np.int64)
-    known = np.asarray(team_known, dtype=bool).copy()
-    known[np.arange(len(agent_ids)), agent_ids] = False
+    agent_ids = np.ascontiguousarray(agent_ids, dtype=np.int64).reshape(-1)
     n = agent_ids.shape[0]
     bh, bw = grid.shape
+    nx, ny, _ = grid.lattice_shape
     planes = np.zeros((n, len(ACTOR_PLANES), bh, bw), dtype=np.float32)
-    planes[:, 0] = (agent_ids / max(n_agents - 1, 1))[:, None, None]
-    planes[:, 1] = (np.asarray(remaining, dtype=np.float64) / budget)[:, None, None]
-    planes[:, 2] = egocentric_positions(grid, nodes, team_nodes, known)
-    pooled_means = np.asarray(pooled_means)
-    planes[:, 3] = pooled_means[:, STAT_PROBABILITY]
-    planes[:, 4] = pooled_means[:, STAT_WEIGHTED_ENTROPY]
-    own_cover = grid.coverage(own_bounds)
-    planes[:, 5] = own_cover * pooled_means[:, STAT_WEIGHTED_ENTROPY]
-    planes[:, 6] = _footprint_plane(grid.row_edges, grid.col_edges, grid.block_cells, own_cover,
-                                    np.ascontiguousarray(team_bounds, dtype=np.int64).reshape(n, -1, 4),
-                                    known)
-    planes[:, LOOKAHEAD_PLANES] = np.asarray(lookahead, dtype=np.float32)[:, :, None, None]
+    _fill_actor_planes(planes, agent_ids, n_agents, np.ascontiguousarray(remaining, dtype=np.float64).reshape(n),
+                       budget, np.ascontiguousarray(nodes, dtype=np.int64).reshape(n, 3),
+                       np.ascontiguousarray(team_nodes, dtype=np.int64).reshape(n, -1, 3),
+                       np.ascontiguousarray(team_known, dtype=np.bool_).reshape(n, -1),
+                       np.ascontiguousarray(pooled_means, dtype=np.float64),
+                       np.ascontiguousarray(own_bounds, dtype=np.int64).reshape(n, 4),
+                       np.ascontiguousarray(team_bounds, dtype=np.int64).reshape(n, -1, 4),
+                       np.ascontiguousarray(lookahead, dtype=np.float32).reshape(n, -1),
+                       grid.row_edges, grid.col_edges, grid.block_cells, nx, ny, grid.n_levels)
     return planes
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_actor_planes(planes, agent_ids, n_agents, remaining, budget, nodes, team_nodes, team_known, pooled_means,
+                       own_bounds, team_bounds, lookahead, row_edges, col_edges, block_cells, nx, ny, n_levels):
+    """`actor_planes` into ``planes`` (zeros), one UAV at a time, in float64 (coverage as `PlanningGrid.coverage`).
+    One kernel call, so a one-UAV decision pays no per-plane numpy overhead (test_features.py: equal to the
+    planes written out in numpy)."""
+    n, n_team = team_nodes.shape[0], team_nodes.shape[1]
+    bh, bw = block_cells.shape
+    cy, cx = bh // 2, bw // 2
+    known = team_known.copy()
+    own_cover = np.empty((n, bh, bw), dtype=np.float64)
+    rows = np.empty(bh, dtype=np.float64)
+    cols = np.empty(bw, dtype=np.float64)
+    for a in range(n):
+        known[a, agent_ids[a]] = False
+        planes[a, 0] = agent_ids[a] / max(n_agents - 1, 1)
+        planes[a, 1] = remaining[a] / budget
+        ix, iy = nodes[a, 0], nodes[a, 1]
+        for r in range(bh):                                   # (a) position plane, egocentric
+            for c in range(bw):
+                y, x = iy + r - cy, ix + c - cx
+                planes[a, 2, r, c] = 0.0 if (0 <= y < ny and 0 <= x < nx) else -1.0
+        for j in range(n_team):
+            dx, dy = team_nodes[a, j, 0] - ix, team_nodes[a, j, 1] - iy
+            if known[a, j] and abs(dx) <= cx and abs(dy) <= cy:
+                value = np.float32((team_nodes[a, j, 2] + 1.0) / n_levels)
+                planes[a, 2, cy + dy, cx + dx] = max(planes[a, 2, cy + dy, cx + dx], value)
+        planes[a, 2, cy, cx] = (nodes[a, 2] + 1.0) / n_levels
+        r0, r1, c0, c1 = own_bounds[a, 0], own_bounds[a, 1], own_bounds[a, 2], own_bounds[a, 3]
+        for b in range(bh):
+            rows[b] = max(min(r1, row_edges[b + 1]) - max(r0, row_edges[b]), 0)
+        for b in range(bw):
+            cols[b] = max(min(c1, col_edges[b + 1]) - max(c0, col_edges[b]), 0)
+        for r in range(bh):
+            for c in range(bw):
+                own_cover[a, r, c] = rows[r] * cols[c] / block_cells[r, c]
+                planes[a, 3, r, c] = pooled_means[a, STAT_PROBABILITY, r, c]
+                planes[a, 4, r, c] = pooled_means[a, STAT_WEIGHTED_ENTROPY, r, c]
+                planes[a, 5, r, c] = own_cover[a, r, c] * pooled_means[a, STAT_WEIGHTED_ENTROPY, r, c]
+        for k in range(lookahead.shape[1]):
+            planes[a, LOOKAHEAD_START + k] = lookahead[a, k]
+    planes[:, 6] = _footprint_plane(row_edges, col_edges, block_cells, own_cover, team_bounds, known)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -143,26 +182,6 @@ def _footprint_plane(row_edges, col_edges, block_cells, own_cover, team_bounds, 
             for bc in range(bw):
                 out[a, br, bc] = min(own_cover[a, br, bc] + team[br, bc], 1.0)
     return out
-
-
-def egocentric_positions(grid: PlanningGrid, nodes, team_nodes, known) -> np.ndarray:
-    """(A, Bh, Bw) plane (a): window centred on each UAV; -1 off the area, level values at UAVs."""
-    bh, bw = grid.shape
-    nx, ny, _ = grid.lattice_shape
-    n = nodes.shape[0]
-    cy, cx = bh // 2, bw // 2
-    # Window cell (r, c) shows lattice column ix + c - cx and row iy + r - cy.
-    cols = nodes[:, 0, None] + np.arange(bw)[None, :] - cx
-    rows = nodes[:, 1, None] + np.arange(bh)[None, :] - cy
-    inside = (rows[:, :, None] >= 0) & (rows[:, :, None] < ny) & (cols[:, None, :] >= 0) & (cols[:, None, :] < nx)
-    plane = np.where(inside, 0.0, -1.0).astype(np.float32)
-    offsets = team_nodes[:, :, :2] - nodes[:, None, :2]                      # (A, N, 2) dx, dy
-    in_window = known & (np.abs(offsets[..., 0]) <= cx) & (np.abs(offsets[..., 1]) <= cy)
-    a_idx, t_idx = np.nonzero(in_window)
-    values = level_value(team_nodes[a_idx, t_idx], grid.n_levels)
-    np.maximum.at(plane, (a_idx, cy + offsets[a_idx, t_idx, 1], cx + offsets[a_idx, t_idx, 0]), values)
-    plane[np.arange(n), cy, cx] = level_value(nodes, grid.n_levels)
-    return plane
 
 
 def critic_planes(grid: PlanningGrid, nodes, remaining, budget: int, global_pooled_means,
