@@ -1,4 +1,5 @@
-"""The centralized COMA critic (training only): Q of each of agent i's actions given the others' actions.
+"""The centralized critics (training only): COMA's Q of each of agent i's actions given the others' actions,
+and MAPPO's state value of agent i (`value_critic`: the same network without the action inputs).
 
 Input of one (mission state, agent i) sample:
   * the global critic planes ``(5, Bh, Bw)`` (`features.CRITIC_PLANES`: budget, (f) all positions,
@@ -8,8 +9,8 @@ Input of one (mission state, agent i) sample:
     i's own slot zeroed.
 The conv trunk reads the 12 stacked planes (with ``egocentric``, also the global map planes (g)-(i) and
 agent i's map planes re-centred on agent i, as the actor sees them); the id and actions join the
-flattened features before the MLP, whose output is ``Q(s, (u^-i, a))`` for every action a of agent i: one pass gives all the
-counterfactuals the COMA baseline needs.
+flattened features before the MLP, whose output is ``Q(s, (u^-i, a))`` for every action a of agent i: one
+pass gives all the counterfactuals the COMA baseline needs.
 
 The critic always reads the pooled planes, whatever ADR encoder the actor uses: it never flies, and
 keeping its input fixed makes the none / PCA / AE comparison a comparison of actors only.
@@ -53,10 +54,11 @@ class CriticNetwork(nn.Module):
     """``Q (B, A)`` from state planes ``(B, 5, Bh, Bw)``, agent planes ``(B, 13, Bh, Bw)``, and the one-hots."""
 
     def __init__(self, n_agents: int, n_actions: int, grid_shape=(11, 11),
-                 architecture: CriticArchitecture = CriticArchitecture()):
+                 architecture: CriticArchitecture = CriticArchitecture(), *, reads_actions: bool = True):
         super().__init__()
         self.n_agents, self.n_actions, self.grid_shape = n_agents, n_actions, tuple(grid_shape)
         self.architecture = architecture
+        self.reads_actions = reads_actions   # False: a state-value critic V(s, i) (`value_critic`, MAPPO)
         layers, c_in = [], len(CRITIC_PLANES) + len(ACTOR_PLANES)
         if architecture.egocentric:
             c_in += (GLOBAL_MAP_PLANES.stop - GLOBAL_MAP_PLANES.start) + (MAP_PLANES.stop - MAP_PLANES.start)
@@ -67,7 +69,7 @@ class CriticNetwork(nn.Module):
             c_in = c_out
             h, w = (h + 2 * (k // 2) - k) // stride + 1, (w + 2 * (k // 2) - k) // stride + 1
         self.trunk = nn.Sequential(*layers, nn.Flatten())
-        head, width = [], c_in * h * w + n_agents + n_agents * n_actions
+        head, width = [], c_in * h * w + n_agents + n_agents * n_actions * reads_actions
         for hidden in architecture.hidden:
             head += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
@@ -83,6 +85,8 @@ class CriticNetwork(nn.Module):
             planes.append(egocentric_window(torch.cat([state[:, GLOBAL_MAP_PLANES], agent_planes[:, MAP_PLANES]], 1),
                                             row, col))
         x = self.trunk(torch.cat(planes, dim=1))
+        if not self.reads_actions:
+            return self.head(torch.cat([x, F.one_hot(agent_ids, self.n_agents).float()], dim=1))
         return self.head(torch.cat([x, *self.action_inputs(agent_ids, joint_actions)], dim=1))
 
     def action_inputs(self, agent_ids: torch.Tensor, joint_actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,3 +95,9 @@ class CriticNetwork(nn.Module):
         others = F.one_hot(joint_actions.clamp(0, self.n_actions - 1), self.n_actions).float()
         others = others * (1.0 - ids)[:, :, None]
         return ids, others.flatten(1)
+
+
+def value_critic(n_agents: int, grid_shape=(11, 11), architecture: CriticArchitecture = CriticArchitecture()
+                 ) -> CriticNetwork:
+    """``V(s, i)`` ``(B, 1)``: the same inputs without the actions (MAPPO's agent-specific global state)."""
+    return CriticNetwork(n_agents, 1, grid_shape, architecture, reads_actions=False)

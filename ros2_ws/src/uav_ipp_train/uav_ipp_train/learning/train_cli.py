@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help='the actor reads the lookahead planes (expected gain of each move)')
     group.add_argument('--imitation-cycles', type=int,
                        help='first cycles clone greedy_weighted (behaviour-cloning warm start; needs --lookahead)')
+    group.add_argument('--learner', choices=('coma', 'mappo'), help="coma (the paper's) or mappo")
     group.add_argument('--seed', type=int)
     group.add_argument('--threads', type=int, help='torch CPU threads')
     group.add_argument('--n-envs', type=int, help='missions stepped at once')
@@ -54,16 +55,19 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument('--eval-every', type=int)
     group.add_argument('--eval-missions', type=int, help='validation missions per scenario')
     group.add_argument('--patience', type=int, help='validations without windowed improvement before stopping')
-    group.add_argument('--data-passes', type=int)
-    group.add_argument('--batch-size', type=int)
+    group.add_argument('--data-passes', type=int, help="passes over a cycle's batch (COMA data_passes, MAPPO epochs)")
+    group.add_argument('--batch-size', type=int, help='agent-samples per gradient step')
+    group.add_argument('--actor-lr', type=float, help="the learner's actor Adam rate")
+    group.add_argument('--imitation-coef', type=float, help="weight of greedy_weighted's cross-entropy in the actor loss")
     parser.add_argument('--no-progress', action='store_true')
     parser.add_argument('--no-tensorboard', action='store_true')
     return parser
 
 
 _TRAIN_OVERRIDES = ('mission_path', 'scenarios', 'encoder', 'encoder_path', 'lookahead', 'imitation_cycles', 'cycles',
-                    'seed', 'threads', 'n_envs', 'episodes_per_cycle', 'eval_every', 'eval_missions', 'patience')
-_COMA_OVERRIDES = ('data_passes', 'batch_size')
+                    'learner', 'seed', 'threads', 'n_envs', 'episodes_per_cycle', 'eval_every', 'eval_missions',
+                    'patience')
+_COMA_OVERRIDES = ('data_passes', 'batch_size', 'actor_lr', 'imitation_coef')   # of the chosen learner
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,9 +89,13 @@ def main(argv: list[str] | None = None) -> int:
             if 'scenarios' in overrides:
                 overrides['scenarios'] = tuple(overrides['scenarios'])
             config = PRESETS[args.preset]
-            coma = {name: getattr(args, name) for name in _COMA_OVERRIDES if getattr(args, name) is not None}
-            if coma:
-                overrides['coma'] = dataclasses.replace(config.coma, **coma)
+            learner = {name: getattr(args, name) for name in _COMA_OVERRIDES if getattr(args, name) is not None}
+            if learner and overrides.get('learner', config.learner) == 'mappo':
+                if 'data_passes' in learner:
+                    learner['epochs'] = learner.pop('data_passes')
+                overrides['mappo'] = dataclasses.replace(config.mappo, **learner)
+            elif learner:
+                overrides['coma'] = dataclasses.replace(config.coma, **learner)
             if 'n_envs' in overrides and 'episodes_per_cycle' not in overrides:
                 overrides['episodes_per_cycle'] = overrides['n_envs']
             config = config.replace(**overrides)

@@ -1,9 +1,10 @@
-"""COMA training of the decentralized actors on the batched in-process missions.
+"""COMA (or MAPPO) training of the decentralized actors on the batched in-process missions.
 
 One process. A *cycle* collects ``episodes_per_cycle`` complete missions with the current actor
 (``n_envs`` missions stepped at once, split evenly over ``scenarios``; one batched actor forward for
 every mission x agent per step; actions sampled from the bounded policy with the annealed ``eps``),
-then runs one `coma.ComaLearner.update`. Every ``eval_every`` cycles (and before the first) the greedy
+then runs one learner update: `coma.ComaLearner` (the paper's method, ``learner='coma'``) or
+`mappo.MappoLearner` (``learner='mappo'``: value critic, GAE, clipped objective). Every ``eval_every`` cycles (and before the first) the greedy
 actor flies fixed validation missions (`evaluation.run_missions`); the windowed validation metric drives
 early stopping, and the best evaluation's actor is exported as ``policy.pt``.
 
@@ -83,8 +84,9 @@ from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.team_policies import ActorTeamPolicy, observe
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS, PAPER_SCENARIOS
 from uav_ipp_train.learning.coma import ComaConfig, ComaLearner, EpisodeBatch
-from uav_ipp_train.learning.critic import CriticArchitecture, CriticNetwork
+from uav_ipp_train.learning.critic import CriticArchitecture, CriticNetwork, value_critic
 from uav_ipp_train.learning.evaluation import run_missions
+from uav_ipp_train.learning.mappo import MappoConfig, MappoLearner
 
 TRAIN_SEED_BASE = 100_000_000
 VALIDATION_SEED_BASE = 20_000_000
@@ -93,6 +95,7 @@ CHECKPOINT_FORMAT_VERSION = 1
 # Validation scores (means over the validation missions) and whether lower or higher is better;
 # 'quality' = F1 - ROI entropy weighs the two map metrics of the evaluation table alike.
 EVAL_METRICS = {'roi_entropy': 'min', 'f1': 'max', 'return': 'max', 'quality': 'max'}
+LEARNERS = ('coma', 'mappo')
 
 
 class CheckpointError(ValueError):
@@ -121,7 +124,9 @@ class TrainConfig:
     eps_start: float = 0.5
     eps_end: float = 0.02
     eps_anneal_cycles: int = 900
+    learner: str = 'coma'                  # coma (the paper's) | mappo (learning/mappo.py)
     coma: ComaConfig = field(default_factory=ComaConfig)
+    mappo: MappoConfig = field(default_factory=MappoConfig)
     actor: ActorArchitecture = field(default_factory=ActorArchitecture)
     critic: CriticArchitecture = field(default_factory=CriticArchitecture)
     eval_every: int = 50                   # cycles between validations (one also runs before training)
@@ -143,6 +148,8 @@ class TrainConfig:
             raise ValueError(f'n_envs {self.n_envs} must give every scenario of {self.scenarios} a mission')
         if self.episodes_per_cycle < self.n_envs or self.episodes_per_cycle % self.n_envs:
             raise ValueError(f'episodes_per_cycle {self.episodes_per_cycle} must be a multiple of n_envs {self.n_envs}')
+        if self.learner not in LEARNERS:
+            raise ValueError(f'learner must be one of {LEARNERS}, got {self.learner!r}')
         if self.imitation_cycles and not self.lookahead:
             raise ValueError('imitation_cycles > 0 clones the greedy teacher from the lookahead planes: set lookahead')
         if self.eval_metric not in EVAL_METRICS:
@@ -163,6 +170,7 @@ class TrainConfig:
         data = dict(data)
         data['scenarios'] = tuple(data['scenarios'])
         data['coma'] = ComaConfig(**data['coma'])
+        data['mappo'] = MappoConfig(**data.get('mappo', {}))   # runs from before MAPPO have none: COMA runs
         data['actor'] = ActorArchitecture.from_dict(data['actor'])
         data['critic'] = CriticArchitecture.from_dict(data['critic'])
         return cls(**data)
@@ -190,6 +198,12 @@ PRESETS: dict[str, TrainConfig] = {
                              actor=ActorArchitecture(lookahead_init_scale=20.0), imitation_cycles=20, cycles=100,
                              eps_start=0.05, eps_end=0.02, eps_anneal_cycles=100, eval_every=10, patience=8,
                              coma=ComaConfig(actor_lr=2e-5, imitation_lr=1e-4, imitation_coef=0.5)),
+    # MAPPO beside COMA on the lookahead recipe (docs/experiments/lookahead.md): the same warm start and
+    # teacher cross-entropy, then the clipped objective on GAE advantages from a value critic.
+    'lookahead_mappo': TrainConfig(preset='lookahead_mappo', scenarios=GENERATED_SCENARIOS, lookahead=True,
+                                   actor=ActorArchitecture(lookahead_init_scale=20.0), imitation_cycles=20,
+                                   cycles=100, eps_start=0.05, eps_end=0.02, eps_anneal_cycles=100, eval_every=10,
+                                   patience=8, learner='mappo', mappo=MappoConfig(imitation_coef=0.5)),
     # The paper's scale (mission-parameters.md): 1500 cycles of 5 passes x 600-sample batches, Adam with the
     # IROS code's learning rates (the paper's "momentum 0.9" read as Adam's beta1), patience 100 cycles.
     'paper': TrainConfig(preset='paper', n_envs=18, episodes_per_cycle=18, cycles=1500, eps_anneal_cycles=1500,
@@ -280,8 +294,11 @@ class Trainer:
                                    expected_input_shape=(len(MAP_CHANNELS), self.base_mission.grid_size,
                                                          self.base_mission.grid_size))
         actor = ActorNetwork(ActorInputSpec.for_encoder(encoder, grid_shape, config.lookahead), config.actor)
-        critic = CriticNetwork(self.n_agents, actor.spec.n_actions, grid_shape, config.critic)
-        self.learner = ComaLearner(actor, critic, config.coma)
+        if config.learner == 'mappo':
+            self.learner = MappoLearner(actor, value_critic(self.n_agents, grid_shape, config.critic), config.mappo)
+        else:
+            critic = CriticNetwork(self.n_agents, actor.spec.n_actions, grid_shape, config.critic)
+            self.learner = ComaLearner(actor, critic, config.coma)
         self.policy = ActorPolicy(actor, encoder)
 
         self.cycle = 0
