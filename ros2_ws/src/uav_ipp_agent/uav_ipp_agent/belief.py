@@ -224,8 +224,11 @@ def _prefetch_row(prefetch, row):
 
 @numba.njit(cache=True, inline='always')
 def table_index(l, offset, inv_step):
-    """Nearest index of log-odds l in a table with this offset and step (see `LogoddsTables`)."""
-    return np.int32((l + offset) * inv_step + np.float32(0.5))
+    """Nearest index of log-odds l in a table with this offset and step (see `LogoddsTables`).
+
+    Unsigned: l + offset >= 0 for every clipped log-odds, and an unsigned index spares numba's negative-index
+    wraparound on every lookup (measured: a footprint's gain sum 1.5x faster)."""
+    return np.uint32((l + offset) * inv_step + np.float32(0.5))
 
 
 @numba.njit(cache=True, inline='always')

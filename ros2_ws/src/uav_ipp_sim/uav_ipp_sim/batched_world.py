@@ -18,13 +18,15 @@ the ROS graph:
 `reset` takes one measurement at the start poses, so a budget of B actions yields B + 1 measurements.
 Maps: each mission owns N + 1 maps of one `BeliefStack` (N agents' beliefs, then the global map),
 so every update of a step is one kernel call whatever the batch size. A step has no Python loop over
-missions or agents except each mission's own noise draws: one sensor kernel over all footprints (a
+missions or agents except each mission's own noise draws (split over the numba threads' count of Python
+threads, numpy fills without the GIL): one sensor kernel over all footprints (a
 truth stack), three-entry increment tables per measurement, one belief kernel that updates different
 maps on different numba threads. Results do not depend on the batch size, the slot or the thread count
 (uav_ipp_sim/test/test_batched_world.py); `bench/bench_env.py` measures the speed.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numba
@@ -52,6 +54,16 @@ class StepResult:
     terminated: np.ndarray        # (E,) bool: budgets spent
     executed_actions: np.ndarray  # (E, N) actions actually flown (HOLD = -1 where none was free)
     entropy_reduction: np.ndarray  # (E,) relative weighted-entropy reduction u of the global map
+
+
+_NOISE_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _noise_pool(threads: int) -> ThreadPoolExecutor:
+    """One shared pool per thread count for the per-mission noise draws (`BatchedMissions._draw_noise`)."""
+    if threads not in _NOISE_POOLS:
+        _NOISE_POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix='uav-ipp-noise')
+    return _NOISE_POOLS[threads]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -189,8 +201,7 @@ class BatchedMissions:
         footprints = self._node_footprints.take(flat)
         accuracy = self._node_accuracy[flat]
         noise = np.empty((k * n, pixels, pixels), dtype=np.float32)
-        for slot, env in enumerate(envs):
-            self.sensor.noise(n, self._rngs[env]['sensor'], out=noise[slot * n:(slot + 1) * n])
+        self._draw_noise(envs, noise.reshape(k, n, pixels, pixels))
         classes = self.sensor.classify(self.truth, footprints, accuracy, noise,
                                        truth_index=np.repeat(envs, n))
         self.links[envs] = self._links(envs, poses.reshape(k, n, 3))
@@ -225,6 +236,21 @@ class BatchedMissions:
         bounds = footprints.bounds.reshape(k, n, 4)
         self.bounds[envs] = bounds
         self._seen_pending.append((np.repeat(envs, n), footprints.bounds))
+
+    def _draw_noise(self, envs: np.ndarray, out: np.ndarray) -> None:
+        """out[slot] = the sensor noise of mission envs[slot]'s UAVs, from that mission's own generator.
+
+        With more than one numba thread the missions are split over that many threads (numpy fills without
+        the GIL): each generator still fills only its own mission's slice, so the draws do not change."""
+        def fill(slots):
+            for slot in slots:
+                self.sensor.noise(out.shape[1], self._rngs[envs[slot]]['sensor'], out=out[slot])
+
+        threads = numba.get_num_threads()
+        if threads > 1 and len(envs) >= 2 * threads:
+            list(_noise_pool(threads).map(fill, np.array_split(np.arange(len(envs)), threads)))
+        else:
+            fill(range(len(envs)))
 
     @property
     def seen(self) -> np.ndarray:
