@@ -13,6 +13,7 @@ from uav_ipp_sim.team_policies import ActorTeamPolicy
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
 from uav_ipp_train.learning.evaluation import run_missions
+from uav_ipp_train.learning.mappo import MappoConfig, MappoLearner
 from uav_ipp_train.learning.train_cli import main as train_main
 from uav_ipp_train.learning.training import (
     PRESETS,
@@ -36,17 +37,19 @@ def comparable(history):
     return [{k: v for k, v in row.items() if not k.endswith('_s')} for row in history]
 
 
-def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path):
-    straight = Trainer(TINY, tmp_path / 'straight', tensorboard=False)
+@pytest.mark.parametrize('learner', ['coma', 'mappo'])
+def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path, learner):
+    config = TINY.replace(learner=learner, mappo=MappoConfig(epochs=2, batch_size=40, actor_lr=1e-3, critic_lr=1e-3))
+    straight = Trainer(config, tmp_path / 'straight', tensorboard=False)
     straight.train()
-    interrupted = Trainer(TINY.replace(cycles=1), tmp_path / 'resumed', tensorboard=False)
+    interrupted = Trainer(config.replace(cycles=1), tmp_path / 'resumed', tensorboard=False)
     interrupted.train()
     resumed = Trainer.resume(tmp_path / 'resumed', cycles=2, tensorboard=False)
-    assert resumed.cycle == 1
+    assert resumed.cycle == 1 and isinstance(resumed.learner, MappoLearner) == (learner == 'mappo')
     resumed.train()
     for name, tensor in straight.learner.state_dict()['actor'].items():
         assert torch.equal(tensor, resumed.learner.actor.state_dict()[name]), name
-    for net in ('critic', 'target_critic'):
+    for net in ('critic', 'target_critic') if learner == 'coma' else ('critic',):
         for name, tensor in straight.learner.state_dict()[net].items():
             assert torch.equal(tensor, resumed.learner.state_dict()[net][name]), (net, name)
     assert comparable(straight.history) == comparable(resumed.history)
