@@ -190,3 +190,33 @@ def test_boundary_density():
     half[:, 2:] = 1.0
     checker = np.indices((4, 4)).sum(axis=0) % 2
     np.testing.assert_allclose(boundary_density(np.stack([uniform, half, checker])), [0.0, 4 / 24, 1.0])
+
+
+@pytest.mark.parametrize('kind', ['pca', 'pca_whitened', 'ae', 'ae_tied'])
+def test_torch_free_encoding_of_resampled_maps_equals_the_torch_path(kind):
+    if kind.startswith('pca'):
+        encoder = make_pca()
+        if kind == 'pca_whitened':
+            scale = np.random.default_rng(3).uniform(0.5, 4.0, (INPUT_SHAPE[0], 121)).astype(np.float32)
+            encoder = PCAEncoder(INPUT_SHAPE, encoder.components.numpy(), encoder.mean.numpy(), 32, score_scale=scale)
+    else:
+        encoder = make_ae(tied_weights=kind == 'ae_tied')
+    for n in (1, 5):
+        maps = np.random.default_rng(n).random((n, INPUT_SHAPE[0], 32, 32), dtype=np.float32)
+        torch_features = encoder.encode_resampled(torch.from_numpy(maps)).numpy()
+        numpy_features = encoder.encode_resampled(maps)
+        assert isinstance(numpy_features, np.ndarray) and numpy_features.dtype == np.float32
+        np.testing.assert_allclose(numpy_features, torch_features, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(encoder.encode_resampled(maps[0]), torch_features[0], rtol=1e-4, atol=1e-5)
+
+
+def test_torch_free_autoencoder_features_follow_the_weights_it_is_trained_to():
+    encoder = make_ae()
+    maps = np.random.default_rng(0).random((3, INPUT_SHAPE[0], 32, 32), dtype=np.float32)
+    before = encoder.encode_resampled(maps)
+    with torch.no_grad():
+        for parameter in encoder.network.parameters():
+            parameter.mul_(1.1)                           # in place, as an optimizer step writes
+    after = encoder.encode_resampled(maps)
+    assert not np.allclose(before, after)
+    np.testing.assert_allclose(after, encoder.encode_resampled(torch.from_numpy(maps)).numpy(), rtol=1e-4, atol=1e-5)

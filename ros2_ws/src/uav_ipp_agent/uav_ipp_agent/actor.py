@@ -50,7 +50,7 @@ from torch.nn import functional as F
 
 from . import actor_inference
 from .atomic_files import atomic_write
-from .encoders import MapEncoder, library_versions, load_encoder
+from .encoders import MapEncoder, ParameterSnapshot, channels_last_rows, conv_layout, library_versions, load_encoder
 from .features import ACTOR_PLANES, LOOKAHEAD_PLANES, MAP_PLANES
 from .lattice import N_ACTIONS
 
@@ -194,7 +194,7 @@ class ActorNetwork(nn.Module):
         if spec.lookahead:
             self.lookahead_scale = nn.Parameter(torch.tensor(float(architecture.lookahead_init_scale)))
         self.trunk_output_shape = (c_in, h, w)
-        self.inference_layout = _InferenceLayout(self)
+        self.inference_layout = ParameterSnapshot(self, _inference_layout)
 
     def forward(self, spatial: torch.Tensor, vector: torch.Tensor | None = None,
                 lookahead: torch.Tensor | None = None) -> torch.Tensor:
@@ -239,64 +239,37 @@ def _split_inputs(spec: ActorInputSpec, planes, features, concatenate) -> tuple:
 
 # ---- inference without torch (module doc: why) ---------------------------------------------------
 
-class _InferenceLayout:
-    """The network's parameters laid out for the `actor_inference` kernels, rebuilt whenever one changes (an
-    optimizer step and `load_state_dict` write in place and bump the tensor's version counter)."""
+def _inference_layout(network: 'ActorNetwork') -> tuple:
+    """(trunk convs, head linears, lookahead scale) laid out for the `actor_inference` kernels: each conv as
+    `encoders.conv_layout` plus whether a ReLU follows, each linear as (W ``(D_in, D_out)``, bias, ReLU after)."""
+    def relu_after(layers, i):
+        return i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
 
-    def __init__(self, network: 'ActorNetwork'):
-        self._parameters = list(network.parameters())
-        self._key = None
-        self.trunk: list[tuple] = []
-        self.head: list[tuple] = []
-        self.lookahead_scale = np.float32(0.0)
-
-    def of(self, network: 'ActorNetwork') -> '_InferenceLayout':
-        key = tuple(p._version for p in self._parameters)
-        if key != self._key:
-            self._build(network)
-            self._key = key
-        return self
-
-    def _build(self, network: 'ActorNetwork') -> None:
-        def following_relu(layers, i):
-            return i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
-
-        trunk, shape = list(network.trunk), None
-        self.trunk = []
-        for i, layer in enumerate(trunk):
-            if isinstance(layer, nn.Conv2d):
-                weight = layer.weight.detach().numpy().transpose(2, 3, 1, 0)          # (k, k, C_in, C_out)
-                self.trunk.append((np.ascontiguousarray(weight.reshape(-1, weight.shape[3])), _bias(layer),
-                                   layer.kernel_size[0], layer.stride[0], layer.padding[0], following_relu(trunk, i)))
-            elif not isinstance(layer, (nn.ReLU, nn.Flatten)):
-                raise TypeError(f'no torch-free inference for trunk layer {type(layer).__name__}')
-        shape = network.trunk_output_shape                                              # (C, H, W)
-        head = list(network.head)
-        self.head = []
-        for i, layer in enumerate(head):
-            if isinstance(layer, nn.Linear):
-                weight = layer.weight.detach().numpy().T                                  # (D_in, D_out)
-                if not self.head:   # the kernels flatten channels-last; torch flattened (C, H, W)
-                    n_flat = int(np.prod(shape))
-                    flat = weight[:n_flat].reshape(*shape, -1).transpose(1, 2, 0, 3).reshape(n_flat, -1)
-                    weight = np.concatenate([flat, weight[n_flat:]])
-                self.head.append((np.ascontiguousarray(weight), _bias(layer), following_relu(head, i)))
-            elif not isinstance(layer, nn.ReLU):
-                raise TypeError(f'no torch-free inference for head layer {type(layer).__name__}')
-        if network.spec.lookahead:
-            self.lookahead_scale = np.float32(network.lookahead_scale.item())
-
-
-def _bias(layer: nn.Module) -> np.ndarray:
-    n_out = layer.weight.shape[0]
-    return np.zeros(n_out, np.float32) if layer.bias is None else layer.bias.detach().numpy().copy()
+    trunk, head = list(network.trunk), list(network.head)
+    convs, linears = [], []
+    for i, layer in enumerate(trunk):
+        if isinstance(layer, nn.Conv2d):
+            convs.append((*conv_layout(layer), relu_after(trunk, i)))
+        elif not isinstance(layer, (nn.ReLU, nn.Flatten)):
+            raise TypeError(f'no torch-free inference for trunk layer {type(layer).__name__}')
+    for i, layer in enumerate(head):
+        if isinstance(layer, nn.Linear):
+            weight = layer.weight.detach().numpy().T
+            if not linears:   # the kernels flatten channels-last; torch flattened (C, H, W)
+                weight = channels_last_rows(weight, network.trunk_output_shape)
+            bias = np.zeros(weight.shape[1], np.float32) if layer.bias is None else layer.bias.detach().numpy().copy()
+            linears.append((np.ascontiguousarray(weight), bias, relu_after(head, i)))
+        elif not isinstance(layer, nn.ReLU):
+            raise TypeError(f'no torch-free inference for head layer {type(layer).__name__}')
+    scale = np.float32(network.lookahead_scale.item()) if network.spec.lookahead else np.float32(0.0)
+    return convs, linears, scale
 
 
 def inference_logits(network: 'ActorNetwork', spatial, vector=None, lookahead=None) -> np.ndarray:
     """``network.forward`` without torch (`actor_inference` kernels): float32 logits ``(B, n_actions)``."""
-    layout = network.inference_layout.of(network)
+    convs, linears, lookahead_scale = network.inference_layout.get()
     x = actor_inference.trunk_input(np.ascontiguousarray(spatial, dtype=np.float32), network.egocentric)
-    for weight, bias, k, stride, pad, relu in layout.trunk:
+    for weight, bias, k, stride, pad, relu in convs:
         x = actor_inference.conv2d_nhwc(x, weight, bias, k, stride, pad, relu)
     parts = [x.reshape(x.shape[0], -1)]
     if vector is not None:
@@ -309,10 +282,10 @@ def inference_logits(network: 'ActorNetwork', spatial, vector=None, lookahead=No
         relative = actor_inference.relative_gains(lookahead)
         parts += [lookahead, relative]
     x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
-    for weight, bias, relu in layout.head:
+    for weight, bias, relu in linears:
         x = actor_inference.linear(x, weight, bias, relu)
     if relative is not None:
-        x += layout.lookahead_scale * relative
+        x += lookahead_scale * relative
     return x
 
 

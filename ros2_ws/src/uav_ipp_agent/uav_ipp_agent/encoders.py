@@ -29,6 +29,9 @@ PCA inference is then one batched matrix product. The same resampling (``area_re
 rollouts not even that runs: the belief kernels keep every map's channels area-resampled to the encoder's
 input size as measurements land (``belief.BeliefStack.area_channels``), and ``encode_resampled`` takes those
 directly (``resample_size`` x ``resample_size``); ``encode`` of full-resolution maps gives the same features.
+Given numpy, ``encode_resampled`` of PCA and the autoencoders runs without torch (BLAS products and the
+`actor_inference` conv kernels on a snapshot of the weights): a one-UAV encode through torch costs ~0.5 ms (PCA)
+and ~1.5 ms (AE) of per-operator overhead; test_encoders.py checks both paths agree to float32 rounding.
 
 Channels: PCA keeps one basis per channel (the channels have different statistics: a probability map, its
 entropy, a binary footprint map), so its output keeps the channel axis for the actor's conv layers. The
@@ -61,6 +64,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import actor_inference
 from .atomic_files import atomic_write
 from .belief import area_matrix
 from .features import MAP_CHANNELS
@@ -118,6 +122,42 @@ def boundary_density(maps: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     return (vertical.sum(axis=(-2, -1)) + horizontal.sum(axis=(-2, -1))) / n_pairs
 
 
+class ParameterSnapshot:
+    """``build(module)``: numpy arrays derived from a torch module's parameters for torch-free inference,
+    rebuilt whenever a parameter changes (optimizer steps and `load_state_dict` write in place and bump each
+    tensor's version counter, so a snapshot is never stale)."""
+
+    def __init__(self, module: nn.Module, build):
+        self._module, self._build = module, build
+        self._parameters = list(module.parameters())
+        self._key, self._value = None, None
+
+    def get(self):
+        key = tuple(p._version for p in self._parameters)
+        if key != self._key:
+            with torch.no_grad():
+                self._value = self._build(self._module)
+            self._key = key
+        return self._value
+
+
+def conv_layout(conv: nn.Conv2d) -> tuple:
+    """(weight ``(k * k * C_in, C_out)``, bias, k, stride, padding) of a square zero-padded conv for
+    `actor_inference.conv2d_nhwc`."""
+    weight = conv.weight.detach().numpy().transpose(2, 3, 1, 0)                  # (k, k, C_in, C_out)
+    bias = np.zeros(weight.shape[3], np.float32) if conv.bias is None else conv.bias.detach().numpy().copy()
+    return (np.ascontiguousarray(weight.reshape(-1, weight.shape[3])), bias, conv.kernel_size[0], conv.stride[0],
+            conv.padding[0])
+
+
+def channels_last_rows(weight_t: np.ndarray, shape: Sequence[int]) -> np.ndarray:
+    """``weight_t (D_in, D_out)`` of a linear layer whose first ``prod(shape)`` inputs were flattened from
+    ``shape = (C, H, W)``, reordered for inputs flattened channels-last ``(H, W, C)``."""
+    n_flat = int(np.prod(shape))
+    flat = weight_t[:n_flat].reshape(*shape, -1).transpose(1, 2, 0, 3).reshape(n_flat, -1)
+    return np.ascontiguousarray(np.concatenate([flat, weight_t[n_flat:]]))
+
+
 def _to_float_tensor(maps: np.ndarray | torch.Tensor) -> torch.Tensor:
     if isinstance(maps, torch.Tensor):
         return maps.float()
@@ -130,8 +170,8 @@ def _to_float_tensor(maps: np.ndarray | torch.Tensor) -> torch.Tensor:
 class ConvAutoEncoder(nn.Module):
     """Conv encoder-decoder ``(C, S, S) -> latent -> (C, S, S)`` logits; S divisible by 2**len(widths).
 
-    Encoder: inputs centred to [-1, 1], stride-2 4x4 convs with ReLU (each halves S), then a linear map to a tanh-bounded latent (bounded
-    so the actor's first layer sees a stable scale). Decoder mirrors it with transposed convs. With
+    Encoder: inputs centred to [-1, 1], stride-2 4x4 convs with ReLU (each halves S), then a linear map to a
+    tanh-bounded latent (bounded so the actor's first layer sees a stable scale). Decoder mirrors it with transposed convs. With
     ``tied_weights`` the decoder reuses the encoder's weights transposed (W' = W^T, paper Eqs. 8-10) and only
     owns its biases; a transposed conv with the conv's own kernel is exactly its adjoint.
     """
@@ -262,23 +302,28 @@ class MapEncoder(abc.ABC):
     def _encode_resampled(self, maps: torch.Tensor) -> torch.Tensor:
         raise ValueError(f'the {self.kind} encoder reads full-resolution maps only')
 
+    def _encode_resampled_numpy(self, maps: np.ndarray) -> np.ndarray | None:
+        """`_encode_resampled` without torch for a validated float32 numpy batch; None: use torch."""
+        return None
+
     def encode_resampled(self, maps: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
         """Encode map channels already area-resampled to ``resample_size`` (``(B, C, S, S)`` or one set), e.g.
         `BeliefStack.area_channels`, kept incrementally: the features `encode` gives for the full-resolution
         maps (up to float rounding), without the per-decision full-map resampling."""
         as_numpy = not isinstance(maps, torch.Tensor)
-        x = _to_float_tensor(maps)
-        single = x.dim() == 3
+        x = np.ascontiguousarray(maps, dtype=np.float32) if as_numpy else maps.float()
+        single = x.ndim == 3
         if single:
-            x = x.unsqueeze(0)
+            x = x[None]
         shape = (self.input_shape[0], self.resample_size, self.resample_size)
-        if self.resample_size is None or x.dim() != 4 or tuple(x.shape[1:]) != shape:
+        if self.resample_size is None or x.ndim != 4 or tuple(x.shape[1:]) != shape:
             raise ValueError(f'{self.kind} encoder expects resampled maps of shape (B, {shape}), got {tuple(x.shape)}')
-        with torch.no_grad():
-            features = self._encode_resampled(x)
-        if single:
-            features = features[0]
-        return features.numpy() if as_numpy else features
+        features = self._encode_resampled_numpy(x) if as_numpy else None
+        if features is None:
+            with torch.no_grad():
+                features = self._encode_resampled(torch.from_numpy(x) if as_numpy else x)
+            features = features.numpy() if as_numpy else features
+        return features[0] if single else features
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -363,6 +408,7 @@ class PCAEncoder(MapEncoder):
             if score_scale.shape != components.shape[:2] or not np.all(np.isfinite(score_scale) & (score_scale > 0)):
                 raise ValueError(f'score_scale must be ({n_channels}, {components.shape[1]}) positive finite values')
             self.score_scale = torch.from_numpy(score_scale)
+        self._components_t = np.ascontiguousarray(components.transpose(0, 2, 1))   # (C, D, K): torch-free encode
 
     @property
     def n_components(self) -> int:
@@ -391,6 +437,14 @@ class PCAEncoder(MapEncoder):
         if self.score_scale is not None:
             scores = scores / self.score_scale
         return scores.reshape(maps.shape[0], *self.output_shape)
+
+    def _encode_resampled_numpy(self, maps: np.ndarray) -> np.ndarray:
+        b, c = maps.shape[:2]
+        centred = maps.reshape(b, c, -1) - self.mean.numpy()
+        scores = np.matmul(centred.transpose(1, 0, 2), self._components_t).transpose(1, 0, 2)   # (B, C, K)
+        if self.score_scale is not None:
+            scores = scores / self.score_scale.numpy()
+        return np.ascontiguousarray(scores).reshape(b, *self.output_shape)
 
     def reconstruct(self, maps: np.ndarray | torch.Tensor) -> torch.Tensor:
         """Project and back-project: ``(B, C, S, S)`` reconstruction at the downsampled resolution."""
@@ -436,6 +490,7 @@ class AutoEncoderMapEncoder(MapEncoder):
             raise ValueError(f'network takes {network.in_channels} channels, maps have {self.input_shape[0]}')
         self.kind = kind
         self.network = network.eval()
+        self._layout = ParameterSnapshot(network, _encoder_layout)
 
     @property
     def downsample_size(self) -> int:
@@ -454,6 +509,14 @@ class AutoEncoderMapEncoder(MapEncoder):
 
     def _encode_resampled(self, maps: torch.Tensor) -> torch.Tensor:
         return self.network.encode(maps)
+
+    def _encode_resampled_numpy(self, maps: np.ndarray) -> np.ndarray:
+        """`ConvAutoEncoder.encode` without torch: centring, the stride-2 convs + ReLU, the tanh latent."""
+        convs, (weight, bias) = self._layout.get()
+        x = np.ascontiguousarray((np.float32(2.0) * maps - np.float32(1.0)).transpose(0, 2, 3, 1))
+        for layer in convs:
+            x = actor_inference.conv2d_nhwc(x, *layer, True)
+        return np.tanh(actor_inference.linear(x.reshape(x.shape[0], -1), weight, bias, False))
 
     def reconstruct(self, maps: np.ndarray | torch.Tensor) -> torch.Tensor:
         """``(B, C, S, S)`` reconstruction in [0, 1] at the downsampled resolution."""
@@ -553,3 +616,11 @@ def load_map_encoder(path: str | os.PathLike, grid_size: int, *, expected_kind: 
         raise EncoderArtifactError(f'encoder artifact {path} was fitted on channels {tuple(channels)}, '
                                    f'the actor feeds {MAP_CHANNELS}')
     return encoder
+
+
+def _encoder_layout(network: ConvAutoEncoder) -> tuple:
+    """The encoder half of a ConvAutoEncoder for `AutoEncoderMapEncoder._encode_resampled_numpy`."""
+    convs = [conv_layout(conv) for conv in network.convs]
+    linear = network.to_latent
+    weight = channels_last_rows(linear.weight.detach().numpy().T, network.bottleneck_shape)
+    return convs, (weight, linear.bias.detach().numpy().copy())
