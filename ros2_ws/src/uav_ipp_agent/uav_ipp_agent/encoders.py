@@ -171,9 +171,9 @@ class ConvAutoEncoder(nn.Module):
     """Conv encoder-decoder ``(C, S, S) -> latent -> (C, S, S)`` logits; S divisible by 2**len(widths).
 
     Encoder: inputs centred to [-1, 1], stride-2 4x4 convs with ReLU (each halves S), then a linear map to a
-    tanh-bounded latent (bounded so the actor's first layer sees a stable scale). Decoder mirrors it with transposed convs. With
-    ``tied_weights`` the decoder reuses the encoder's weights transposed (W' = W^T, paper Eqs. 8-10) and only
-    owns its biases; a transposed conv with the conv's own kernel is exactly its adjoint.
+    tanh-bounded latent (bounded so the actor's first layer sees a stable scale). Decoder mirrors it with
+    transposed convs. With ``tied_weights`` the decoder reuses the encoder's weights transposed (W' = W^T, paper
+    Eqs. 8-10) and only owns its biases; a transposed conv with the conv's own kernel is exactly its adjoint.
     """
 
     def __init__(self, in_channels: int, input_size: int = DEFAULT_DOWNSAMPLE_SIZE,
