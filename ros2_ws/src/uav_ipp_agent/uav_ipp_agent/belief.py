@@ -542,13 +542,22 @@ def _footprint_area_channels(logodds, threshold, area, cumulative, rects, n_rect
 
 
 @numba.njit(cache=True, nogil=True)
-def _area_channels_batch(logodds, threshold, area_grid, area, cumulative, maps, rects, n_rects, out):
-    """out[k] (4, S, S) float32 = the area channels of map maps[k] with footprint rectangles rects[k, :n_rects[k]]
-    (the own one first): P and w H from the kept area grid, the footprint channels computed here."""
+def _area_channels_batch(logodds, threshold, area_grid, area, cumulative, maps, own_bounds, team_bounds, team_known,
+                         out):
+    """out[k] (4, S, S) float32 = the area channels of map maps[k] with its footprint rectangles: own_bounds[k]
+    first, then the known teammates' team_bounds[k] in index order. P and w H from the kept area grid, the
+    footprint channels computed here."""
     footprint = np.empty((2, out.shape[2], out.shape[3]))
+    rects = np.empty((team_bounds.shape[1] + 1, 4), dtype=np.int64)
     for k in range(maps.shape[0]):
         m = maps[k]
-        _footprint_area_channels(logodds[m], threshold, area, cumulative, rects[k], n_rects[k], footprint)
+        rects[0] = own_bounds[k]
+        n_rects = 1
+        for j in range(team_bounds.shape[1]):
+            if team_known[k, j]:
+                rects[n_rects] = team_bounds[k, j]
+                n_rects += 1
+        _footprint_area_channels(logodds[m], threshold, area, cumulative, rects, n_rects, footprint)
         out[k, 0] = area_grid[m, 0]
         out[k, 1] = area_grid[m, 1]
         out[k, 2] = footprint[0]
@@ -782,15 +791,12 @@ class BeliefStack:
         if not self.area_size:
             raise ValueError('area_channels needs enable_area(size) first')
         maps = np.ascontiguousarray(np.atleast_1d(maps), dtype=np.int64)
-        known = np.asarray(team_known, dtype=bool).reshape(maps.shape[0], -1)
-        bounds = np.asarray(team_bounds, dtype=np.int64).reshape(maps.shape[0], -1, 4)
-        order = np.argsort(~known, axis=1, kind='stable')          # the known teammates first, in index order
-        rects = np.empty((maps.shape[0], bounds.shape[1] + 1, 4), dtype=np.int64)
-        rects[:, 0] = np.asarray(own_bounds, dtype=np.int64).reshape(-1, 4)
-        rects[:, 1:] = np.take_along_axis(bounds, order[..., None], axis=1)
+        known = np.ascontiguousarray(team_known, dtype=np.bool_).reshape(maps.shape[0], -1)
+        bounds = np.ascontiguousarray(team_bounds, dtype=np.int64).reshape(maps.shape[0], -1, 4)
+        own = np.ascontiguousarray(own_bounds, dtype=np.int64).reshape(-1, 4)
         out = np.empty((maps.shape[0], 4, self.area_size, self.area_size), dtype=np.float32)
         _area_channels_batch(self.logodds, _WEIGHT_THRESHOLD32, self.area, self.area_rows, self.area_cumulative, maps,
-                             rects, 1 + known.sum(axis=1).astype(np.int64), out)
+                             own, bounds, known, out)
         return out
 
     def pooled_mean(self, m: int | None = None) -> np.ndarray:

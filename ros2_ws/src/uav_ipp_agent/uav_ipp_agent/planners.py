@@ -26,7 +26,7 @@ from typing import Mapping, Protocol
 import numba
 import numpy as np
 
-from .belief import class_weights, entropy_bits, logodds_tables, probability, table_grid, table_index
+from .belief import class_weights, entropy_bits, logodds_tables, probability, run_kernel, table_grid, table_index
 from .camera import CameraModel, logit
 from .lattice import ACTION_DELTAS, DOWN, EAST, NORTH, SOUTH, UP, WEST, Lattice
 from .mission import MissionConfig
@@ -235,9 +235,17 @@ class LookaheadGains:
         return (self(logodds_stack, maps, nodes, masks) / self.reference).astype(np.float32)
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
 def _action_gains(logodds_stack, maps, nodes, masks, bounds_at, gain, offset, inv_step, excluded, out):
-    """out[a, k] = gain of the footprint move k leads UAV a to (left as is where masked); UAVs on threads."""
+    """out[a, k] = gain of the footprint move k leads UAV a to (left as is where masked); UAVs on numba threads
+    when there are enough of them (a one-UAV decision skips the thread pool's start-up)."""
+    run_kernel(_action_gains_serial, _action_gains_parallel, maps.shape[0] >= _PARALLEL_MIN_UAVS, logodds_stack, maps,
+               nodes, masks, bounds_at, gain, offset, inv_step, excluded, out)
+
+
+_PARALLEL_MIN_UAVS = 8
+
+
+def _action_gains_impl(logodds_stack, maps, nodes, masks, bounds_at, gain, offset, inv_step, excluded, out):
     for a in numba.prange(maps.shape[0]):
         logodds = logodds_stack[maps[a]]
         for k in range(ACTION_DELTAS.shape[0]):
@@ -248,6 +256,11 @@ def _action_gains(logodds_stack, maps, nodes, masks, bounds_at, gain, offset, in
             z = nodes[a, 2] + ACTION_DELTAS[k, 2]
             out[a, k] = _footprint_gain(logodds, gain[z], offset, inv_step, bounds_at[x, y, z, 0],
                                         bounds_at[x, y, z, 1], bounds_at[x, y, z, 2], bounds_at[x, y, z, 3], excluded)
+
+
+# One body, two builds: prange is a plain range in the serial one (bit-identical results).
+_action_gains_serial = numba.njit(cache=True, nogil=True)(_action_gains_impl)
+_action_gains_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_action_gains_impl)
 
 
 class GreedyInformationPlanner:
