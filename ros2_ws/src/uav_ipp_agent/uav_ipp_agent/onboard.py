@@ -207,9 +207,7 @@ class OnboardAgent:
         size = getattr(decider, 'encoder_input_size', None)
         if size:  # an ADR actor: keep its encoder's input resolution up to date as measurements land
             self.belief.stack.enable_area(size)
-            # compile the area kernel now, before the node reports ready, not in the first step's goal timeout
-            n = config.n_agents
-            self.belief.stack.area_channels(0, np.zeros(4, np.int64), np.zeros((n, 4), np.int64), np.zeros(n, bool))
+        self._compile_decision_kernels()
         self.lattice_tolerance = lattice_tolerance
         self.max_patches = max_patches
         self.future_steps = future_steps
@@ -424,6 +422,28 @@ class OnboardAgent:
         self.node_history.append(self.node.copy())
         self.entropy_history.append(self.mean_entropy_nats())
         return heard
+
+    def _compile_decision_kernels(self) -> None:
+        """One throwaway decision's kernels (lookahead gains, planes, area channels, the actor's forward) on the
+        prior belief, so numba compiles them (or loads its cache) now, before the node reports ready: on a fresh
+        install they would otherwise compile inside the first step's goal timeout. Changes no state."""
+        n = self.config.n_agents
+        nx, ny, _ = self.lattice.shape
+        node = np.array([[nx // 2, ny // 2, 0]], np.int64)
+        mask = action_mask(self.lattice, node[0], [])[None]
+        planes = actor_planes(self.grid, np.array([self.agent_id]), n, np.array([self.config.budget]),
+                              self.config.budget, node, np.zeros((1, n, 3), np.int64), np.zeros((1, n), bool),
+                              self.belief.stack.pooled_mean(0)[None], np.zeros((1, 4), np.int64),
+                              np.zeros((1, n, 4), np.int64),
+                              self.lookahead.normalized(self.belief.stack.logodds, [0], node, mask))
+        features = None
+        if self.belief.stack.area_size:
+            channels = self.belief.stack.area_channels(0, np.zeros(4, np.int64), np.zeros((n, 4), np.int64),
+                                                       np.zeros(n, bool))
+            if isinstance(self.decider, ActorPlanner):
+                features = self.decider.policy.encode_inputs(channels[None])
+        if isinstance(self.decider, ActorPlanner):
+            self.decider.policy.probabilities(planes, mask, features)
 
     def observation(self, heard: Mapping[int, TeamPacket], mask: np.ndarray) -> AgentObservation:
         """Actor planes of this step, built exactly as BatchedMissions.actor_observations does."""
