@@ -142,3 +142,4 @@ def test_out_of_range_input_is_refused():
 def test_clip_beyond_the_table_is_refused():
     with pytest.raises(ValueError, match='logodds_clip'):
         BeliefStack(SMALL.replace(belief=BeliefConfig(logodds_clip=TABLE_LIMIT + 1)), 1)
+

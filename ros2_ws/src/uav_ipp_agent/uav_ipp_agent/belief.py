@@ -32,6 +32,7 @@ import os
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
+from types import FunctionType
 from typing import NamedTuple
 
 import numba
@@ -124,6 +125,24 @@ if 'NUMBA_THREADING_LAYER' not in os.environ:
 # workqueue must not be entered from two threads at once: parallel builds run under this lock, and a
 # caller that finds it taken runs the serial build (same results) instead of waiting.
 _PARALLEL_LOCK = threading.Lock()
+
+
+def serial_and_parallel(impl):
+    """(serial, parallel) numba builds of one kernel body, prange a plain range in the serial one.
+
+    Each build is cached under its own name: numba's on-disk cache keys a function by its qualified name and
+    first line, not by its compile flags, so two builds of one function object share one cache entry, and
+    whichever compiled first is loaded for both (found 2026-12-17: the parallel belief update then ran on one
+    thread, cpu/wall 1.00, in every process after the first)."""
+    def renamed(suffix):
+        function = FunctionType(impl.__code__, impl.__globals__, f'{impl.__name__}_{suffix}',
+                                      impl.__defaults__, impl.__closure__)
+        function.__qualname__ = f'{impl.__qualname__}_{suffix}'
+        function.__doc__ = impl.__doc__
+        return function
+
+    return (numba.njit(cache=True, nogil=True)(renamed('serial')),
+            numba.njit(cache=True, nogil=True, parallel=True)(renamed('parallel')))
 
 
 def run_kernel(serial, parallel, use_parallel: bool, *args):
@@ -414,8 +433,7 @@ def _apply_grouped_impl(logodds, pooled, totals, interest, map_interest, row_blo
 
 
 # One body, two builds: prange is a plain range in the serial one.
-_apply_grouped_serial = numba.njit(cache=True, nogil=True)(_apply_grouped_impl)
-_apply_grouped_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_apply_grouped_impl)
+_apply_grouped_serial, _apply_grouped_parallel = serial_and_parallel(_apply_grouped_impl)
 
 
 def group_by_map(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -570,8 +588,7 @@ def _fill_maps_impl(logodds, maps, value):
         logodds[maps[q]] = value
 
 
-_fill_maps_serial = numba.njit(cache=True, nogil=True)(_fill_maps_impl)
-_fill_maps_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_fill_maps_impl)
+_fill_maps_serial, _fill_maps_parallel = serial_and_parallel(_fill_maps_impl)
 
 
 @numba.njit(cache=True, nogil=True)

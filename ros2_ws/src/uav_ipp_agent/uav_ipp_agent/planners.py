@@ -26,7 +26,16 @@ from typing import Mapping, Protocol
 import numba
 import numpy as np
 
-from .belief import class_weights, entropy_bits, logodds_tables, probability, run_kernel, table_grid, table_index
+from .belief import (
+    class_weights,
+    entropy_bits,
+    logodds_tables,
+    probability,
+    run_kernel,
+    serial_and_parallel,
+    table_grid,
+    table_index,
+)
 from .camera import CameraModel, logit
 from .lattice import ACTION_DELTAS, DOWN, EAST, NORTH, SOUTH, UP, WEST, Lattice
 from .mission import MissionConfig
@@ -259,8 +268,7 @@ def _action_gains_impl(logodds_stack, maps, nodes, masks, bounds_at, gain, offse
 
 
 # One body, two builds: prange is a plain range in the serial one (bit-identical results).
-_action_gains_serial = numba.njit(cache=True, nogil=True)(_action_gains_impl)
-_action_gains_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_action_gains_impl)
+_action_gains_serial, _action_gains_parallel = serial_and_parallel(_action_gains_impl)
 
 
 class GreedyInformationPlanner:

@@ -122,3 +122,22 @@ def test_class_tables_equal_full_image_increments(present):
     np.testing.assert_array_equal(own, likelihood_to_logodds(likelihood, clip))
     np.testing.assert_array_equal(radio, quantize_increments(likelihood_to_logodds(likelihood, clip))[2])
     assert (SAYS_BACKGROUND, SAYS_TARGET, SAYS_NOTHING) == (0, 1, 2)
+
+
+def test_the_serial_and_parallel_builds_of_a_kernel_never_share_a_cache_entry():
+    """Defect (found 2026-12-17): numba's on-disk cache keys a function by its name and first line, not by its
+    flags, so two builds of one function shared an entry and the parallel belief update, loaded from the serial
+    build's cache, ran on one thread in every process after the first."""
+    from uav_ipp_agent import belief, planners
+    from uav_ipp_sim import sensor
+
+    pairs = [(belief._apply_grouped_serial, belief._apply_grouped_parallel),
+             (belief._fill_maps_serial, belief._fill_maps_parallel),
+             (planners._action_gains_serial, planners._action_gains_parallel),
+             (sensor._pixel_truth_serial, sensor._pixel_truth_parallel),
+             (sensor._classify_serial, sensor._classify_parallel)]
+    index_files = [build._cache._cache_file._index_name for pair in pairs for build in pair]
+    assert len(set(index_files)) == len(index_files), index_files
+    for serial, parallel in pairs:
+        assert not serial.targetoptions.get('parallel') and parallel.targetoptions.get('parallel')
+        assert serial.py_func.__code__ is parallel.py_func.__code__        # one body: the same results

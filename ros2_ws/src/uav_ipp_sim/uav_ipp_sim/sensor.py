@@ -15,7 +15,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from uav_ipp_agent.belief import footprints_fit, run_kernel
+from uav_ipp_agent.belief import footprints_fit, run_kernel, serial_and_parallel
 from uav_ipp_agent.camera import CameraModel, Footprints
 from uav_ipp_agent.mission import MissionConfig
 
@@ -107,10 +107,8 @@ def _classify_impl(truth, truth_index, row0, col0, n_rows, n_cols, pixel_rows, p
                 out_row[pc] = SAYS_NOTHING if t == OUTSIDE else t ^ wrong
 
 
-_pixel_truth_serial = numba.njit(cache=True, nogil=True)(_pixel_truth_impl)
-_pixel_truth_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_pixel_truth_impl)
-_classify_serial = numba.njit(cache=True, nogil=True)(_classify_impl)
-_classify_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_classify_impl)
+_pixel_truth_serial, _pixel_truth_parallel = serial_and_parallel(_pixel_truth_impl)
+_classify_serial, _classify_parallel = serial_and_parallel(_classify_impl)
 
 
 # Footprints per call below which the kernels run on one thread (a footprint is ~10 us of work).
