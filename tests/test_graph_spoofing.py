@@ -51,7 +51,10 @@ def assert_same_mission(sim, agents, clean):
 def fly(run_dir, ros_env):
     spoofer = subprocess.Popen([sys.executable, str(SPOOFER), '--uav', '0', '--timeout', '80', '--n-agents', '2'],
                                env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    mission = start_mission(run_dir, ros_env, OVERRIDES, '--planner', 'greedy', '--observers', '1')
+    # a step a second, so that the spoofer acts on every step however fast the agents decide (they decide in
+    # ~0.5 ms since the torch-free path; the trajectories do not depend on the pace)
+    mission = start_mission(run_dir, ros_env, OVERRIDES, '--planner', 'greedy', '--observers', '1',
+                            '--min-step-period', '1.0')
     output, _ = finish(mission, run_dir)
     assert mission.returncode == 0, output
     out, err = spoofer.communicate(timeout=30)
