@@ -282,18 +282,24 @@ class ComaLearner:
                 **({'imitation_agreement': float(np.mean(agreements))} if imitate else {})}
 
     # -- checkpointing ------------------------------------------------------------------------------
+    CHECKPOINT_PARTS = ('actor', 'critic', 'target_critic', 'actor_optimizer', 'critic_optimizer',
+                        'imitation_optimizer')
+
     def state_dict(self) -> dict:
-        return {'actor': self.actor.state_dict(), 'critic': self.critic.state_dict(),
-                'target_critic': self.target_critic.state_dict(),
-                'actor_optimizer': self.actor_optimizer.state_dict(),
-                'critic_optimizer': self.critic_optimizer.state_dict(),
-                'imitation_optimizer': self.imitation_optimizer.state_dict()}
+        return learner_state(self, self.CHECKPOINT_PARTS)
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state['actor'])
-        self.critic.load_state_dict(state['critic'])
-        self.target_critic.load_state_dict(state['target_critic'])
-        self.actor_optimizer.load_state_dict(state['actor_optimizer'])
-        self.critic_optimizer.load_state_dict(state['critic_optimizer'])
-        if 'imitation_optimizer' in state:   # checkpoints written before the warm start existed have none
-            self.imitation_optimizer.load_state_dict(state['imitation_optimizer'])
+        # checkpoints written before the warm start existed have no imitation optimizer
+        load_learner_state(self, state, self.CHECKPOINT_PARTS, optional=('imitation_optimizer',))
+
+
+def learner_state(learner, parts) -> dict:
+    """The state dicts of a learner's networks and optimizers, by attribute name (a checkpoint's 'learner')."""
+    return {name: getattr(learner, name).state_dict() for name in parts}
+
+
+def load_learner_state(learner, state: dict, parts, optional=()) -> None:
+    """`learner_state` back into the learner; a missing part raises KeyError unless it is ``optional``."""
+    for name in parts:
+        if name in state or name not in optional:
+            getattr(learner, name).load_state_dict(state[name])

@@ -39,6 +39,8 @@ from uav_ipp_train.learning.coma import (
     EpisodeBatch,
     greedy_teacher_actions,
     imitation_loss,
+    learner_state,
+    load_learner_state,
     make_optimizer,
     minibatches,
 )
@@ -198,16 +200,10 @@ class MappoLearner:
                        'td_target': float(returns.mean()), 'advantage_abs': float(advantages.abs().mean())})
         return result
 
+    CHECKPOINT_PARTS = ('actor', 'critic', 'actor_optimizer', 'critic_optimizer', 'imitation_optimizer')
+
     def state_dict(self) -> dict:
-        return {'actor': self.actor.state_dict(), 'critic': self.critic.state_dict(),
-                'actor_optimizer': self.actor_optimizer.state_dict(),
-                'critic_optimizer': self.critic_optimizer.state_dict(),
-                'imitation_optimizer': self.imitation_optimizer.state_dict()}
+        return learner_state(self, self.CHECKPOINT_PARTS)
 
     def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state['actor'])
-        self.critic.load_state_dict(state['critic'])
-        self.actor_optimizer.load_state_dict(state['actor_optimizer'])
-        self.critic_optimizer.load_state_dict(state['critic_optimizer'])
-        self.imitation_optimizer.load_state_dict(state['imitation_optimizer'])
-
+        load_learner_state(self, state, self.CHECKPOINT_PARTS)
