@@ -1,5 +1,6 @@
 """The ADR experiment runner end to end at a tiny scale: encoders fitted, runs trained, figure, table."""
 import json
+import math
 
 import pytest
 
@@ -38,3 +39,39 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path):
 def test_experiments_refuse_bad_input(tmp_path, capsys):
     assert experiments.main(['--out', str(tmp_path), '--mission', str(tmp_path / 'missing.yaml')]) == 2
     assert 'experiments: error' in capsys.readouterr().err
+
+
+def test_across_seeds_and_against_none_give_t_intervals_over_the_seeds_runs():
+    from scipy import stats
+
+    from uav_ipp_train.learning.experiments import across_seeds, against_reference, markdown_seed_table
+    samples = {('strip', 'none'): {0: {'f1': 0.5}, 1: {'f1': 0.6}, 2: {'f1': 0.7}},
+               ('strip', 'pca'): {0: {'f1': 0.6}, 1: {'f1': 0.8}, 2: {'f1': 0.7}},
+               ('corner', 'ae'): {0: {'f1': 0.4}}}
+    rows = {(r['scenario'], r['encoder']): r for r in across_seeds(samples)}
+    half = stats.t.ppf(0.975, 2) * 0.1 / 3 ** 0.5           # std 0.1 over three seeds
+    assert rows[('strip', 'none')]['f1'] == pytest.approx(0.6)
+    assert rows[('strip', 'none')]['f1_ci95'] == pytest.approx(half)
+    assert rows[('strip', 'none')]['seeds'] == [0, 1, 2]
+    assert rows[('corner', 'ae')]['f1'] == 0.4 and math.isnan(rows[('corner', 'ae')]['f1_ci95'])
+    diff, = against_reference(samples)                       # corner has no `none`: no row
+    assert (diff['scenario'], diff['encoder'], diff['reference']) == ('strip', 'pca', 'none')
+    assert diff['f1'] == pytest.approx(0.1)                   # paired by seed: +0.1, +0.2, 0.0
+    assert diff['f1_ci95'] == pytest.approx(half)
+    table = markdown_seed_table([rows[('strip', 'none')], rows[('corner', 'ae')]], ['f1'])
+    assert f'| strip | none | 3 | +0.600 [{0.6 - half:+.3f}, {0.6 + half:+.3f}] |' in table
+    assert '| corner | ae | 1 | +0.400 |' in table            # one seed: no interval
+    assert '| strip | pca - none | 3 |' in markdown_seed_table([diff], ['f1'], extra=' vs')
+
+
+def test_run_summary_averages_the_last_cycles_and_takes_the_median_cost():
+    import numpy as np
+
+    from uav_ipp_train.learning.experiments import run_summary
+    cycles = np.arange(1, 21, dtype=float)
+    history = {'cycle': cycles, 'team_reward': cycles / 10, 'mean_q': -cycles, 'policy_entropy': np.ones(20),
+               'collect_s': np.full(20, 1.0), 'update_s': np.r_[np.full(19, 2.0), 100.0]}
+    summary = run_summary(history, window=10)
+    assert summary['final_team_reward'] == pytest.approx(np.mean(cycles[-10:]) / 10)
+    assert summary['final_mean_q'] == pytest.approx(-15.5) and summary['final_policy_entropy'] == 1.0
+    assert (summary['collect_s'], summary['update_s'], summary['cycle_s']) == (1.0, 2.0, 3.0)   # one slow cycle ignored

@@ -45,6 +45,8 @@ from uav_ipp_train.learning.training import Trainer, read_checkpoint
 ENCODERS = ('none', 'pca', 'ae')
 CURVES = (('team_reward', 'team reward per step'), ('mean_q', 'mean Q of the taken actions'),
           ('policy_entropy', 'policy entropy (nats)'))
+COST_COLUMNS = ('collect_s', 'update_s')
+FINAL_WINDOW = 10   # cycles averaged for a run's final training figures
 
 
 def scenario_mission(base: MissionConfig, scenario: str) -> MissionConfig:
@@ -98,7 +100,74 @@ def read_history(run_dir: Path) -> dict[str, np.ndarray]:
 
     with open(run_dir / 'history.csv', newline='') as f:
         rows = list(csv.DictReader(f))
-    return {key: np.array([float(r[key]) for r in rows]) for key in ('cycle', *(k for k, _ in CURVES))}
+    keys = ('cycle', *(k for k, _ in CURVES), *COST_COLUMNS)
+    return {key: np.array([float(r[key]) for r in rows]) for key in keys if not rows or key in rows[0]}
+
+
+def run_summary(history: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> dict[str, float]:
+    """A run's end of training: team reward, Q and policy entropy averaged over its last ``window`` cycles, and
+    its median cycle cost (collect, update and their sum, seconds)."""
+    summary = {f'final_{key}': float(history[key][-window:].mean()) for key, _ in CURVES}
+    for key in COST_COLUMNS:
+        if key in history:
+            summary[key] = float(np.median(history[key]))
+    if all(key in history for key in COST_COLUMNS):
+        summary['cycle_s'] = float(np.median(history['collect_s'] + history['update_s']))
+    return summary
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """(mean, 95 % t half-width) of independent samples; the half-width is nan for fewer than two."""
+    from scipy import stats
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), float('nan')
+    return float(values.mean()), float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
+
+
+def across_seeds(samples: dict[tuple[str, str], dict[int, dict[str, float]]]) -> list[dict]:
+    """Per (scenario, encoder): every figure's mean and 95 % t half-width across its seeds' runs
+    (``samples[(scenario, encoder)][seed] = {figure: value}``; each seed's run is one sample)."""
+    rows = []
+    for (scenario, encoder), by_seed in samples.items():
+        row = {'scenario': scenario, 'encoder': encoder, 'seeds': sorted(by_seed)}
+        for figure in next(iter(by_seed.values())):
+            row[figure], row[f'{figure}_ci95'] = t_interval([run[figure] for run in by_seed.values()])
+        rows.append(row)
+    return rows
+
+
+def against_reference(samples: dict[tuple[str, str], dict[int, dict[str, float]]],
+                      reference: str = 'none') -> list[dict]:
+    """Every encoder minus ``reference`` in the same scenario, paired by training seed (same seed, same
+    training missions): mean difference of each figure and its 95 % t half-width across the shared seeds."""
+    rows = []
+    for (scenario, encoder), by_seed in samples.items():
+        base = samples.get((scenario, reference))
+        if encoder == reference or base is None:
+            continue
+        shared = sorted(set(by_seed) & set(base))
+        if not shared:
+            continue
+        row = {'scenario': scenario, 'encoder': encoder, 'reference': reference, 'seeds': shared}
+        for figure in by_seed[shared[0]]:
+            row[figure], row[f'{figure}_ci95'] = t_interval([by_seed[s][figure] - base[s][figure] for s in shared])
+        rows.append(row)
+    return rows
+
+
+def markdown_seed_table(rows: list[dict], figures: Sequence[str], key: str = 'encoder',
+                        extra: str = '') -> str:
+    """Rows of `across_seeds` / `against_reference` as a markdown table: mean [95 % interval] per figure."""
+    lines = [f'| scenario | {key}{extra} | seeds | ' + ' | '.join(figures) + ' |', '|' + '---|' * (3 + len(figures))]
+    for row in rows:
+        cells = []
+        for figure in figures:
+            mean, half = row[figure], row[f'{figure}_ci95']
+            cells.append(f'{mean:+.3f}' if np.isnan(half) else f'{mean:+.3f} [{mean - half:+.3f}, {mean + half:+.3f}]')
+        name = row[key] if not extra else f"{row[key]} - {row['reference']}"
+        lines.append(f"| {row['scenario']} | {name} | {len(row['seeds'])} | " + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
 
 
 def seed_band(runs: Sequence[dict], key: str, smooth: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -14,13 +14,21 @@ from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_ta
 from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
     ENCODERS,
+    FINAL_WINDOW,
+    across_seeds,
+    against_reference,
     encoder_artifact,
     evaluate_policies,
+    markdown_seed_table,
     plot_training_curves,
     read_history,
+    run_summary,
     scenario_mission,
 )
 from uav_ipp_train.learning.training import PRESETS
+
+SEED_METRICS = ('roi_entropy', 'f1', 'return')   # held-out metrics carried into the across-seeds tables
+SEED_FIGURES = ('final_team_reward', 'final_mean_q', 'final_policy_entropy', 'roi_entropy', 'f1', 'cycle_s')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--ray', default='', metavar='auto|ADDRESS',
                         help='run one grid cell per Ray task: auto = a local Ray on this machine, ADDRESS = join a '
                              'cluster (learning/experiment_grid.py); finished cells are reused either way')
+    parser.add_argument('--eval-every', type=int, help="cycles between a run's validations (default: the preset's)")
     parser.add_argument('--threads', type=int, default=2)
     parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
     parser.add_argument('--egocentric-actor', action='store_true',
@@ -69,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         preset = preset.replace(seed=args.seed, threads=args.threads, mission_path=args.mission or '',
                                 actor=dataclasses.replace(preset.actor, egocentric=args.egocentric_actor),
                                 **shortened)
+        if args.eval_every:
+            preset = preset.replace(eval_every=args.eval_every)
         encoder_dir = Path(args.encoder_dir) if args.encoder_dir else None
         seeds = args.seeds or [args.seed]
         cells = []
@@ -83,34 +94,51 @@ def main(argv: list[str] | None = None) -> int:
         paths = run_cells(cells, args.ray, args.threads)
         policies: dict[str, dict[str, Path]] = {}
         figures = []
+        samples: dict[tuple[str, str], dict[int, dict[str, float]]] = {}   # per cell: final figures, then metrics
         for scenario in args.scenarios:
             histories = {}
             for cell, path in zip(cells, paths):
                 if cell.scenario == scenario:
                     label = cell.encoder if len(seeds) == 1 else f'{cell.encoder}-s{cell.seed}'
                     policies.setdefault(scenario, {})[label] = Path(path)
-                    histories.setdefault(cell.encoder, []).append(read_history(cell.run_dir))
+                    history = read_history(cell.run_dir)
+                    histories.setdefault(cell.encoder, []).append(history)
+                    samples.setdefault((scenario, cell.encoder), {})[cell.seed] = run_summary(history)
             figures.append(plot_training_curves(scenario, histories, out / f'fig_{scenario}.png', args.smooth))
         if args.no_evaluation:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
                   f'under {out} (no evaluation)')
             return 0
         rows, paired = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
+        by_policy = {(row['scenario'], row['policy']): row for row in rows}
+        for cell in cells:
+            row = by_policy[(cell.scenario, f'coma-{cell.encoder}' + ('' if len(seeds) == 1 else f'-s{cell.seed}'))]
+            samples[(cell.scenario, cell.encoder)][cell.seed].update(
+                {name: row[f'{name}_mean'] for name in SEED_METRICS})
     except (ValueError, OSError, MissionConfigError) as error:
         print(f'experiments: error: {error}', file=sys.stderr)
         return 2
     table = markdown_table(rows)
+    seed_rows, differences = across_seeds(samples), against_reference(samples)
     report = ['# ADR experiments', '',
               f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seeds {seeds}; '
               f'{args.eval_missions} held-out missions per scenario and policy (reward: the mission file\'s Eq. 1).',
               '', '## Training curves (paper Figures 10-15: reward, Q, policy entropy per scenario)', '',
               *[f'- `{f.name}`' for f in figures], '', '## Evaluation', '', table,
               'Paired over the same missions (trained policy minus baseline; ROI entropy: lower is better, '
-              'F1: higher is better):', '', markdown_paired_table(paired)]
+              'F1: higher is better):', '', markdown_paired_table(paired),
+              f'## Across seeds (mean [95 % t interval] over {len(seeds)} training seeds per cell)', '',
+              f'Final training figures: the mean of the last {FINAL_WINDOW} cycles of a run; held-out metrics: the '
+              'mean over the evaluation missions of its best checkpoint; cost: the median cycle (s).', '',
+              markdown_seed_table(seed_rows, SEED_FIGURES), '',
+              'Each encoder minus `none` in the same scenario, paired by training seed:', '',
+              markdown_seed_table(differences, SEED_FIGURES, extra=' vs'), '']
     with atomic_write(out / 'experiments.md', 'w') as f:
         f.write('\n'.join(report))
     with atomic_write(out / 'evaluation.json', 'w') as f:
-        json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired,
+        json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired, 'across_seeds': seed_rows,
+                   'against_none': differences,
+                   'runs': {f'{s}/{e}/seed{seed}': v for (s, e), d in samples.items() for seed, v in d.items()},
                    'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}}, f, indent=2)
     print(table)
     print(f'experiments: wrote {out}/experiments.md, evaluation.json and {len(figures)} figures')
