@@ -74,4 +74,5 @@ def test_run_summary_averages_the_last_cycles_and_takes_the_median_cost():
     summary = run_summary(history, window=10)
     assert summary['final_team_reward'] == pytest.approx(np.mean(cycles[-10:]) / 10)
     assert summary['final_mean_q'] == pytest.approx(-15.5) and summary['final_policy_entropy'] == 1.0
+    assert summary['early_team_reward'] == pytest.approx(np.mean(cycles[:10]) / 10)
     assert (summary['collect_s'], summary['update_s'], summary['cycle_s']) == (1.0, 2.0, 3.0)   # one slow cycle ignored

@@ -105,9 +105,11 @@ def read_history(run_dir: Path) -> dict[str, np.ndarray]:
 
 
 def run_summary(history: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> dict[str, float]:
-    """A run's end of training: team reward, Q and policy entropy averaged over its last ``window`` cycles, and
-    its median cycle cost (collect, update and their sum, seconds)."""
+    """A run's end of training: team reward, Q and policy entropy averaged over its last ``window`` cycles; its
+    early training: the team reward averaged over the first half of its cycles (how fast it learns, the paper's
+    "AE ahead early"); and its median cycle cost (collect, update and their sum, seconds)."""
     summary = {f'final_{key}': float(history[key][-window:].mean()) for key, _ in CURVES}
+    summary['early_team_reward'] = float(history['team_reward'][:max(1, len(history['team_reward']) // 2)].mean())
     for key in COST_COLUMNS:
         if key in history:
             summary[key] = float(np.median(history[key]))

@@ -28,7 +28,8 @@ from uav_ipp_train.learning.experiments import (
 from uav_ipp_train.learning.training import PRESETS
 
 SEED_METRICS = ('roi_entropy', 'f1', 'return')   # held-out metrics carried into the across-seeds tables
-SEED_FIGURES = ('final_team_reward', 'final_mean_q', 'final_policy_entropy', 'roi_entropy', 'f1', 'cycle_s')
+SEED_FIGURES = ('final_team_reward', 'final_mean_q', 'final_policy_entropy', 'early_team_reward', 'roi_entropy', 'f1',
+                'cycle_s')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,8 +129,9 @@ def main(argv: list[str] | None = None) -> int:
               'Paired over the same missions (trained policy minus baseline; ROI entropy: lower is better, '
               'F1: higher is better):', '', markdown_paired_table(paired),
               f'## Across seeds (mean [95 % t interval] over {len(seeds)} training seeds per cell)', '',
-              f'Final training figures: the mean of the last {FINAL_WINDOW} cycles of a run; held-out metrics: the '
-              'mean over the evaluation missions of its best checkpoint; cost: the median cycle (s).', '',
+              f'Final training figures: the mean of the last {FINAL_WINDOW} cycles of a run; early team reward: the '
+              'mean of its first half; held-out metrics: the mean over the evaluation missions of its best '
+              'checkpoint; cost: the median cycle (s).', '',
               markdown_seed_table(seed_rows, SEED_FIGURES), '',
               'Each encoder minus `none` in the same scenario, paired by training seed:', '',
               markdown_seed_table(differences, SEED_FIGURES, extra=' vs'), '']
