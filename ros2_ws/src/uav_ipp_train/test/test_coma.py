@@ -258,6 +258,20 @@ def test_targets_come_from_the_target_critic_and_it_is_updated():
         assert not torch.equal(value, target_before[name])
 
 
+def test_whole_batch_passes_in_chunks_equal_one_pass_and_keep_no_graph():
+    """The targets and advantages' critic passes run in chunks to bound their memory: same values, no autograd."""
+    from uav_ipp_train.learning import coma
+    rng = np.random.default_rng(3)
+    batch = tiny_batch(rng, b=3, t=5, n=2)                  # 30 agent-samples
+    learner = make_learner()
+    samples = learner.flatten(batch)
+    one_pass = learner._critic_q(learner.critic, samples)
+    for chunk in (1, 7, 30, 1000):
+        chunked = coma.no_grad_in_chunks(lambda index: learner._critic_q(learner.critic, samples, index), 30, chunk)
+        assert chunked.shape == one_pass.shape and not chunked.requires_grad
+        torch.testing.assert_close(chunked, one_pass.detach(), rtol=1e-6, atol=1e-7)
+
+
 def test_batched_critic_targets_match_per_sample_computation():
     """One batched target pass equals, per agent and episode, the recursion on single-sample Q values."""
     rng = np.random.default_rng(3)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -169,6 +169,18 @@ def minibatches(n: int, batch_size: int, rng: np.random.Generator) -> Iterator[t
 
 # ---- the learner ------------------------------------------------------------------------------------
 
+# Agent-samples per chunk of a whole-batch pass without autograd: in one pass the default batch (1,680 samples)
+# held ~70 MiB of critic activations for the rest of the process (torch keeps freed blocks); chunks keep a few.
+NO_GRAD_CHUNK = 256
+
+
+def no_grad_in_chunks(forward: Callable[[slice], torch.Tensor], n: int, chunk: int = NO_GRAD_CHUNK) -> torch.Tensor:
+    """``forward(index)`` over samples 0..n-1 without autograd, ``chunk`` samples at a time, concatenated: the
+    same values as one pass (test_coma), a fraction of its peak memory."""
+    with torch.no_grad():
+        return torch.cat([forward(slice(start, start + chunk)) for start in range(0, n, chunk)])
+
+
 class ComaLearner:
     """Owns the shared actor, the critic, its target copy and both optimizers."""
 
@@ -211,9 +223,8 @@ class ComaLearner:
         b, t, n = batch.actions.shape
         if not np.asarray(batch.dones)[:, -1].all():
             raise ValueError('EpisodeBatch rows must be complete episodes (dones[:, -1] all True)')
-        with torch.no_grad():
-            q = self._critic_q(self.target_critic, samples)
-            q_taken = q.gather(1, samples['actions'][:, None]).view(b, t, n)
+        q = no_grad_in_chunks(lambda index: self._critic_q(self.target_critic, samples, index), len(samples['actions']))
+        q_taken = q.gather(1, samples['actions'][:, None]).view(b, t, n)
         next_values = torch.cat([q_taken[:, 1:], torch.zeros(b, 1, n)], dim=1)     # v of step t + 1
         rewards = torch.from_numpy(np.asarray(batch.rewards, dtype=np.float32))[:, :, None].expand(b, t, n)
         dones = torch.from_numpy(np.asarray(batch.dones, dtype=bool))[:, :, None].expand(b, t, n)
@@ -247,8 +258,7 @@ class ComaLearner:
                 soft_update(self.target_critic, self.critic, cfg.tau)
                 critic_losses.append(float(loss.detach()))
 
-        with torch.no_grad():
-            q_all = self._critic_q(self.critic, samples)
+        q_all = no_grad_in_chunks(lambda index: self._critic_q(self.critic, samples, index), n)
         actor_losses, actor_norms, entropies, advantages, agreements = [], [], [], [], []
         optimizer = self.imitation_optimizer if imitate else self.actor_optimizer
         for _ in range(cfg.data_passes):

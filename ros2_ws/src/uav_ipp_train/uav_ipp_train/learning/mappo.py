@@ -43,6 +43,7 @@ from uav_ipp_train.learning.coma import (
     load_learner_state,
     make_optimizer,
     minibatches,
+    no_grad_in_chunks,
 )
 from uav_ipp_train.learning.critic import CriticNetwork
 
@@ -145,9 +146,9 @@ class MappoLearner:
             raise ValueError('EpisodeBatch rows must be complete episodes (dones[:, -1] all True)')
         samples = ComaLearner.flatten(batch)
         b, t, n = batch.actions.shape
+        old_values = no_grad_in_chunks(lambda index: self._values(samples, index), batch.n_samples)
+        old_log_pi = no_grad_in_chunks(lambda index: self._log_pi(samples, index, eps)[0], batch.n_samples)
         with torch.no_grad():
-            old_values = self._values(samples)
-            old_log_pi = self._log_pi(samples, slice(None), eps)[0]
             advantages, returns = gae(torch.from_numpy(np.asarray(batch.rewards, np.float32)), old_values.view(b, t, n),
                                       torch.from_numpy(np.asarray(batch.dones, bool)), cfg.gamma, cfg.gae_lambda)
         advantages, returns = advantages.reshape(-1), returns.reshape(-1)
