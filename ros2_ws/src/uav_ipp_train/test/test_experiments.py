@@ -8,7 +8,7 @@ from uav_ipp_train.learning import experiments_cli as experiments
 
 
 @pytest.mark.slow
-def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path):
+def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkeypatch):
     out = tmp_path / 'exp'
     common = ['--preset', 'smoke', '--cycles', '2', '--scenarios', 'strip', '--encoders', 'none', 'pca',
               '--collect-missions', '40', '--threads', '1', '--smooth', '1', '--out', str(out), '--no-progress']
@@ -34,6 +34,17 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path):
     evaluation = json.loads((out / 'evaluation.json').read_text())
     assert {r['policy'] for r in evaluation['paired']} == {'coma-none', 'coma-pca'}
     assert evaluation['preset']['cycles'] == 2
+
+    from uav_ipp_train.learning import experiments as study
+    flown = []
+    real = study.evaluate_policies
+    monkeypatch.setattr(experiments, 'evaluate_policies', lambda *a, **k: flown.append(1) or real(*a, **k))
+    assert experiments.main(common + ['--eval-missions', '2', '--reuse-evaluation']) == 0
+    assert not flown                                       # the same policies on as many missions: reused
+    assert json.loads((out / 'evaluation.json').read_text())['rows'] == evaluation['rows']
+    assert experiments.main(common + ['--eval-missions', '3', '--reuse-evaluation']) == 0
+    assert flown                                           # other mission count: flown again
+    assert {r['missions'] for r in json.loads((out / 'evaluation.json').read_text())['rows']} == {3}
 
 
 def test_experiments_refuse_bad_input(tmp_path, capsys):

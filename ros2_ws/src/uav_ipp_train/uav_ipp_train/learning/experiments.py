@@ -18,15 +18,19 @@ For every scenario (default: the paper's three, ``strip`` / ``corner`` / ``middl
 
 Writes ``OUT/experiments.md`` (table + figure list), ``OUT/evaluation.json``, ``OUT/fig_<scenario>.png``;
 runs under ``OUT/runs/<scenario>_<encoder>_s<seed>``, encoders under ``OUT/encoders``. ``--seeds`` trains every
-cell with several seeds (curves: mean and 95 % band across them; table: one row per seed); ``--ray auto`` runs
-one cell per Ray task on this machine, ``--ray ADDRESS`` on a cluster (`experiment_grid`), with the same results.
+cell with several seeds (curves: mean and 95 % band across them; evaluation table: one row per seed; then the
+across-seeds tables: every run's final training figures, early reward, held-out metrics and cost as mean and
+95 % t interval over its seeds (`across_seeds`), and each encoder minus ``none`` paired by seed
+(`against_reference`)); ``--ray auto`` runs one cell per Ray task on this machine, ``--ray ADDRESS`` on a
+cluster (`experiment_grid`), with the same results.
 
     experiments --preset smoke --out runs/experiments-smoke --eval-missions 5
     experiments --preset default --cycles 300 --out runs/experiments --eval-missions 50 --seeds 0 1 2 --ray auto
 
-Cost (bench/bench_training.py, default preset batch of 30 missions, 2 threads): a cycle takes about the same
-with every encoder now (2026-12-16: none 3.8 s, pca / ae 3.9 s on a busy day; their inputs are kept
-incrementally), so a run's cost is its cycles; a grid of 4 encoders x 4 scenarios x 3 seeds is 48 runs.
+Cost (bench/bench_training.py, default preset batch of 30 missions): a cycle costs about the same with every
+encoder (2026-12-17: none 3.9 s, pca 1.07x, ae 1.11x; their inputs are kept incrementally), so a run's cost is
+its cycles. docs/experiments/README.md's grid (4 encoders x 3 scenarios x 3 seeds at 80 cycles, two cells at a
+time on 2 cores) took about 1 h 45 min; the default recipe's 1,300 cycles would take ~16x that.
 """
 from __future__ import annotations
 

@@ -60,8 +60,24 @@ def build_parser() -> argparse.ArgumentParser:
                         help="keep the actor's egocentric map view for 'none' (default: off for a like-for-like study)")
     parser.add_argument('--no-evaluation', action='store_true',
                         help='train and plot only (e.g. one process per scenario; a final run without it evaluates)')
+    parser.add_argument('--reuse-evaluation', action='store_true',
+                        help='take the held-out results from OUT/evaluation.json when it evaluated the same policy '
+                             'files on as many missions (redraw the report without flying them again)')
     parser.add_argument('--no-progress', action='store_true')
     return parser
+
+
+def previous_evaluation(path: Path, policies: dict, n_missions: int) -> tuple[list[dict], list[dict]] | None:
+    """(rows, paired) of an earlier report that flew exactly these policy files on ``n_missions`` missions per
+    scenario and policy; None when there is none or it differs (the caller then evaluates)."""
+    try:
+        previous = json.loads(path.read_text())
+        same = previous['policies'] == {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}
+        if same and previous['rows'] and all(row['missions'] == n_missions for row in previous['rows']):
+            return previous['rows'], previous['paired']
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
                   f'under {out} (no evaluation)')
             return 0
-        rows, paired = evaluate_policies(base, args.scenarios, policies, args.eval_missions)
+        reused = previous_evaluation(out / 'evaluation.json', policies, args.eval_missions) \
+            if args.reuse_evaluation else None
+        rows, paired = reused or evaluate_policies(base, args.scenarios, policies, args.eval_missions)
         by_policy = {(row['scenario'], row['policy']): row for row in rows}
         for cell in cells:
             row = by_policy[(cell.scenario, f'coma-{cell.encoder}' + ('' if len(seeds) == 1 else f'-s{cell.seed}'))]
