@@ -30,7 +30,7 @@ cluster (`experiment_grid`), with the same results.
 Cost (bench/bench_training.py, default preset batch of 30 missions): a cycle costs about the same with every
 encoder (2026-12-17: none 3.9 s, pca 1.07x, ae 1.11x; their inputs are kept incrementally), so a run's cost is
 its cycles. docs/experiments/README.md's grid (4 encoders x 3 scenarios x 3 seeds at 80 cycles, two cells at a
-time on 2 cores) took about 1 h 45 min; the default recipe's 1,300 cycles would take ~16x that.
+time on 2 cores) took about 2 h 10 min; the default recipe's 1,300 cycles for 48 cells would take ~22x that.
 """
 from __future__ import annotations
 
