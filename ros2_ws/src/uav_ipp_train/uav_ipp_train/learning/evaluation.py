@@ -95,6 +95,15 @@ def summary_rows(results: dict) -> list[dict]:
 PAIRED_METRICS = (('roi_entropy', 'min'), ('f1', 'max'))
 
 
+def t_interval(values: Sequence[float]) -> tuple[float, float]:
+    """(mean, 95 % t half-width) of independent samples; the half-width is nan for fewer than two."""
+    from scipy import stats
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), float('nan')
+    return float(values.mean()), float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
+
+
 def paired_comparisons(results: dict, baselines: Sequence[str] = BASELINE_PLANNERS,
                        metrics: Sequence[tuple[str, str]] = PAIRED_METRICS) -> list[dict]:
     """Every evaluated non-baseline policy against every baseline on the same missions (paired by seed).
@@ -102,8 +111,6 @@ def paired_comparisons(results: dict, baselines: Sequence[str] = BASELINE_PLANNE
     For each metric: the mean of (policy - baseline) over missions with a 95 % t interval, and the share of
     missions where the policy did better. The missions are shared, so a paired interval separates a real
     margin from the spread between terrains that the +- std of the summary table mixes in."""
-    from scipy import stats
-
     rows = []
     for (scenario, policy), curves in results.items():
         if policy in baselines:
@@ -117,10 +124,7 @@ def paired_comparisons(results: dict, baselines: Sequence[str] = BASELINE_PLANNE
             row = {'scenario': scenario, 'policy': policy, 'baseline': baseline, 'missions': len(curves.seeds)}
             for name, better in metrics:
                 diff = curves.final(name) - other.final(name)
-                half = (float(stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff)))
-                        if len(diff) > 1 else float('nan'))
-                row[f'{name}_diff'] = float(diff.mean())
-                row[f'{name}_ci95'] = half
+                row[f'{name}_diff'], row[f'{name}_ci95'] = t_interval(diff)
                 row[f'{name}_win_share'] = float(np.mean(diff < 0 if better == 'min' else diff > 0))
             rows.append(row)
     return rows

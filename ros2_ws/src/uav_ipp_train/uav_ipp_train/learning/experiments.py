@@ -43,7 +43,7 @@ import numpy as np
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
 from uav_ipp_sim.world import held_out_seeds
-from uav_ipp_train.learning.evaluation import paired_comparisons, run_missions, summary_rows
+from uav_ipp_train.learning.evaluation import paired_comparisons, run_missions, summary_rows, t_interval
 from uav_ipp_train.learning.training import Trainer, read_checkpoint
 
 ENCODERS = ('none', 'pca', 'ae')
@@ -120,15 +120,6 @@ def run_summary(history: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> d
     if all(key in history for key in COST_COLUMNS):
         summary['cycle_s'] = float(np.median(history['collect_s'] + history['update_s']))
     return summary
-
-
-def t_interval(values: Sequence[float]) -> tuple[float, float]:
-    """(mean, 95 % t half-width) of independent samples; the half-width is nan for fewer than two."""
-    from scipy import stats
-    values = np.asarray(values, dtype=float)
-    if len(values) < 2:
-        return float(values.mean()), float('nan')
-    return float(values.mean()), float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values)))
 
 
 def across_seeds(samples: dict[tuple[str, str], dict[int, dict[str, float]]]) -> list[dict]:

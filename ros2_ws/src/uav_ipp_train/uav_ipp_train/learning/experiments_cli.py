@@ -109,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
                     config = preset.replace(scenarios=(scenario,), encoder=encoder, encoder_path=path, seed=seed)
                     cells.append(Cell(scenario, encoder, seed, out / 'runs' / f'{scenario}_{encoder}_s{seed}', config))
         paths = run_cells(cells, args.ray, args.threads)
+
+        def label(cell: Cell) -> str:   # a policy's name in the tables: its seed only when there are several
+            return cell.encoder if len(seeds) == 1 else f'{cell.encoder}-s{cell.seed}'
+
         policies: dict[str, dict[str, Path]] = {}
         figures = []
         samples: dict[tuple[str, str], dict[int, dict[str, float]]] = {}   # per cell: final figures, then metrics
@@ -116,8 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             histories = {}
             for cell, path in zip(cells, paths):
                 if cell.scenario == scenario:
-                    label = cell.encoder if len(seeds) == 1 else f'{cell.encoder}-s{cell.seed}'
-                    policies.setdefault(scenario, {})[label] = Path(path)
+                    policies.setdefault(scenario, {})[label(cell)] = Path(path)
                     history = read_history(cell.run_dir)
                     histories.setdefault(cell.encoder, []).append(history)
                     samples.setdefault((scenario, cell.encoder), {})[cell.seed] = run_summary(history)
@@ -131,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         rows, paired = reused or evaluate_policies(base, args.scenarios, policies, args.eval_missions)
         by_policy = {(row['scenario'], row['policy']): row for row in rows}
         for cell in cells:
-            row = by_policy[(cell.scenario, f'coma-{cell.encoder}' + ('' if len(seeds) == 1 else f'-s{cell.seed}'))]
+            row = by_policy[(cell.scenario, f'coma-{label(cell)}')]
             samples[(cell.scenario, cell.encoder)][cell.seed].update(
                 {name: row[f'{name}_mean'] for name in SEED_METRICS})
     except (ValueError, OSError, MissionConfigError) as error:
