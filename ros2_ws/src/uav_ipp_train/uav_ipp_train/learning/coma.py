@@ -30,6 +30,7 @@ from torch.nn import functional as F
 
 from uav_ipp_agent.actor import ActorNetwork, actor_inputs, bounded_policy, policy_entropy
 from uav_ipp_agent.features import LOOKAHEAD_PLANES
+from uav_ipp_train.learning import optimizers
 from uav_ipp_train.learning.critic import CriticNetwork
 
 OPTIMIZERS = ('adam', 'sgd', 'rmsprop')
@@ -152,12 +153,12 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
                 t.copy_(o)
 
 
-def make_optimizer(parameters, lr: float, config: ComaConfig) -> torch.optim.Optimizer:
+def make_optimizer(parameters, lr: float, config: ComaConfig) -> optimizers.Optimizer:
     if config.optimizer == 'adam':
-        return torch.optim.Adam(parameters, lr=lr)
+        return optimizers.Adam(parameters, lr=lr)
     if config.optimizer == 'sgd':
-        return torch.optim.SGD(parameters, lr=lr, momentum=config.momentum)
-    return torch.optim.RMSprop(parameters, lr=lr, momentum=config.momentum)
+        return optimizers.SGD(parameters, lr=lr, momentum=config.momentum)
+    return optimizers.RMSprop(parameters, lr=lr, momentum=config.momentum)
 
 
 def minibatches(n: int, batch_size: int, rng: np.random.Generator) -> Iterator[torch.Tensor]:
@@ -190,7 +191,7 @@ class ComaLearner:
         self.actor_optimizer = make_optimizer(actor.parameters(), config.actor_lr, config)
         self.critic_optimizer = make_optimizer(critic.parameters(), config.critic_lr, config)
         # the warm start's own optimizer: cloning needs ~20x the RL rate, and COMA then starts with fresh moments
-        self.imitation_optimizer = torch.optim.Adam(actor.parameters(), lr=config.imitation_lr)
+        self.imitation_optimizer = optimizers.Adam(actor.parameters(), lr=config.imitation_lr)
 
     # -- data -------------------------------------------------------------------------------------
     @staticmethod

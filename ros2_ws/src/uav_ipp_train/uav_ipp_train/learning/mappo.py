@@ -32,6 +32,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from uav_ipp_agent.actor import ActorNetwork, actor_inputs, bounded_policy, policy_entropy
+from uav_ipp_train.learning import optimizers
 from uav_ipp_train.learning.coma import (
     OPTIMIZERS,
     ComaConfig,
@@ -121,7 +122,7 @@ class MappoLearner:
         optimizer_config = ComaConfig(optimizer=config.optimizer, momentum=config.momentum)
         self.actor_optimizer = make_optimizer(actor.parameters(), config.actor_lr, optimizer_config)
         self.critic_optimizer = make_optimizer(critic.parameters(), config.critic_lr, optimizer_config)
-        self.imitation_optimizer = torch.optim.Adam(actor.parameters(), lr=config.imitation_lr)
+        self.imitation_optimizer = optimizers.Adam(actor.parameters(), lr=config.imitation_lr)
 
     def _values(self, samples: dict, index=slice(None)) -> torch.Tensor:
         return self.critic(samples['states'][index], samples['planes'][index], samples['agent_ids'][index], None)[:, 0]
