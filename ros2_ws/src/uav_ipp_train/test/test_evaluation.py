@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from uav_ipp_agent.mission import load_mission
+from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.metrics import covered_area, f1_score, mission_metrics, rmse, roi_entropy
 from uav_ipp_sim.team_policies import make_team_policy
 from uav_ipp_sim.world import held_out_seeds
@@ -45,6 +46,24 @@ def test_greedy_beats_random_on_entropy_and_is_deterministic():
     # curves start after the first measurement and only go down for entropy
     assert np.all(np.diff(greedy.metrics['roi_entropy'], axis=1) <= 1e-9)
     assert greedy.metrics['covered_area'][:, 0].min() > 0
+
+
+def test_missions_fly_the_same_in_a_given_used_world():
+    """run_missions(missions=...) (the trainer validates in its collection world) gives the curves of a fresh
+    world, whatever that world flew before; a world of another mission configuration is refused."""
+    config = load_mission().replace(budget=5)
+    seeds = held_out_seeds(5)
+    greedy = make_team_policy('greedy', config)
+    fresh = run_missions(config, greedy, seeds, n_envs=5)
+    world = BatchedMissions(config, n_envs=2)
+    run_missions(config, make_team_policy('random', config), [101, 102, 103], missions=world)   # leave it used
+    reused = run_missions(config, greedy, seeds, missions=world)
+    np.testing.assert_array_equal(fresh.paths, reused.paths)
+    np.testing.assert_array_equal(fresh.rewards, reused.rewards)
+    for name, values in fresh.metrics.items():
+        np.testing.assert_array_equal(values, reused.metrics[name])
+    with pytest.raises(ValueError, match='another mission configuration'):
+        run_missions(config.replace(budget=4), greedy, seeds, missions=world)
 
 
 def test_evaluate_cli_writes_table_csv_and_plots(tmp_path):

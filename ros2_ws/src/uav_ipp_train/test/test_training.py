@@ -114,13 +114,17 @@ def test_policy_loading_runs_no_pickled_code(tmp_path):
 
 def test_evaluation_reports_the_real_reward(tmp_path):
     """Defect: an evaluation reward that is always ~0. The validation return is the sum of the step
-    rewards alpha * u + beta the missions actually produced."""
+    rewards alpha * u + beta the missions actually produced. The trainer validates in its collection world
+    (no second set of maps): after a collection, its scores are exactly those of a fresh world."""
     trainer = Trainer(TINY, tmp_path / 'run', tensorboard=False)
+    trainer.train_cycle()
     scores = trainer.evaluate()
     config = trainer.missions['strip']
     curves = run_missions(config, ActorTeamPolicy(trainer.policy), [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + 1],
                           n_envs=2)
-    assert scores['return'] == pytest.approx(curves.rewards.sum(axis=1).mean())
+    assert scores['return'] == curves.rewards.sum(axis=1).mean()
+    assert scores['strip/roi_entropy'] == curves.final('roi_entropy').mean()
+    assert scores['strip/f1'] == curves.final('f1').mean()
     reductions = (curves.rewards - config.reward.beta) / config.reward.alpha
     assert np.all(reductions > 0)                              # every step reduced the map entropy ...
     assert abs(scores['return'] - config.reward.beta * config.budget) > 0.1  # ... and the return shows it

@@ -36,18 +36,24 @@ class MissionCurves:
 
 
 def run_missions(config: MissionConfig, team_policy: TeamPolicy, seeds: Sequence[int], n_envs: int = 8,
-                 keep_maps: int = 1, progress=None) -> MissionCurves:
+                 keep_maps: int = 1, progress=None, missions: BatchedMissions | None = None) -> MissionCurves:
     """Fly every mission of `seeds` with `team_policy`, n_envs at a time; record metric curves.
 
     keep_maps: how many missions (the first ones) keep their final global map and truth for plots.
-    progress: optional callable(n_missions_done) for a progress bar."""
+    progress: optional callable(n_missions_done) for a progress bar.
+    missions: fly in this world of `config` instead of a new one (its n_envs at a time; its missions are reset),
+    e.g. a trainer's collection world between collections, so validating holds no second set of maps.
+    A mission's curves do not depend on the batch it flies in."""
     seeds = list(seeds)
     n_steps = config.budget
     metrics = {name: np.zeros((len(seeds), n_steps + 1)) for name in METRIC_NAMES}
     rewards = np.zeros((len(seeds), n_steps), dtype=np.float32)
     paths = np.zeros((len(seeds), n_steps + 1, config.n_agents, 3), dtype=np.int64)
     final_maps, truths = [], []
-    missions = BatchedMissions(config, n_envs=min(n_envs, len(seeds)))
+    if missions is None:
+        missions = BatchedMissions(config, n_envs=min(n_envs, len(seeds)))
+    elif missions.config != config:
+        raise ValueError('run_missions: the given world flies another mission configuration')
     for start in range(0, len(seeds), missions.n_envs):
         chunk = seeds[start:start + missions.n_envs]
         envs = np.arange(len(chunk))

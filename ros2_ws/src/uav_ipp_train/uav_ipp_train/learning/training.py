@@ -314,35 +314,39 @@ class Trainer:
 
     # -- rollouts --------------------------------------------------------------------------------------
     def collect(self, eps: float) -> tuple[EpisodeBatch, dict]:
-        """``episodes_per_cycle`` complete missions with the sampling actor; returns the batch and stats."""
-        parts, stats = [], []
-        for _ in range(self.config.episodes_per_cycle // self.config.n_envs):
-            batch, info = self._collect_round(eps)
-            parts.append(batch)
-            stats.append(info)
-        joined = {name: np.concatenate([getattr(p, name) for p in parts])
-                  for name in ('states', 'planes', 'masks', 'actions', 'rewards', 'dones')}
-        features = None if parts[0].map_features is None else np.concatenate([p.map_features for p in parts])
-        return EpisodeBatch(map_features=features, **joined), {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+        """``episodes_per_cycle`` complete missions with the sampling actor; returns the batch and stats.
 
-    def _collect_round(self, eps: float) -> tuple[EpisodeBatch, dict]:
+        ``n_envs`` missions at a time, written into one batch allocated up front (no joined copy of the rounds)."""
+        cfg, n = self.config, self.n_agents
+        shape = (cfg.episodes_per_cycle, self.budget)
+        grid = self.groups[0][1].grid.shape
+        batch = EpisodeBatch(
+            states=np.zeros((*shape, 5, *grid), np.float32),
+            planes=np.zeros((*shape, n, len(ACTOR_PLANES), *grid), np.float32),
+            map_features=(np.zeros((*shape, n, *self.policy.spec.encoder_output_shape), np.float32)
+                          if self.policy.uses_map_channels else None),
+            masks=np.zeros((*shape, n, self.policy.spec.n_actions), bool),
+            actions=np.zeros((*shape, n), np.int64), rewards=np.zeros(shape, np.float32),
+            dones=np.zeros(shape, bool))
+        batch.dones[:, -1] = True
+        stats = [self._collect_round(eps, batch, rows) for rows in
+                 np.split(np.arange(cfg.episodes_per_cycle), cfg.episodes_per_cycle // cfg.n_envs)]
+        return batch, {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+
+    def _collect_round(self, eps: float, batch: EpisodeBatch, rows: np.ndarray) -> dict:
+        """Fly one round of ``n_envs`` missions into ``batch`` rows ``rows`` (contiguous); returns its stats."""
         cfg, t_steps, n = self.config, self.budget, self.n_agents
         e = cfg.n_envs
+        rows = slice(int(rows[0]), int(rows[-1]) + 1)
+        states, planes, features = batch.states[rows], batch.planes[rows], batch.map_features
+        features = None if features is None else features[rows]
+        masks, actions, rewards = batch.masks[rows], batch.actions[rows], batch.rewards[rows]
         for _, missions in self.groups:
             seeds = TRAIN_SEED_BASE + 10_000_000 * cfg.seed + self.episodes + np.arange(missions.n_envs)
             self.episodes += missions.n_envs
             missions.reset(seeds)
         interest_totals = np.concatenate([[float(m.stack.interest[env].sum()) for env in range(m.n_envs)]
                                           for _, m in self.groups])
-        grid = self.groups[0][1].grid.shape
-        states = np.zeros((e, t_steps, 5, *grid), np.float32)
-        planes = np.zeros((e, t_steps, n, len(ACTOR_PLANES), *grid), np.float32)
-        features = None
-        if self.policy.uses_map_channels:
-            features = np.zeros((e, t_steps, n, *self.policy.spec.encoder_output_shape), np.float32)
-        masks = np.zeros((e, t_steps, n, self.policy.spec.n_actions), bool)
-        actions = np.zeros((e, t_steps, n), np.int64)
-        rewards = np.zeros((e, t_steps), np.float32)
         reduction = np.zeros((e, t_steps), np.float32)
         for t in range(t_steps):
             seen = [observe(m, self.policy, cfg.encode_chunk) for _, m in self.groups]
@@ -362,12 +366,9 @@ class Trainer:
                 reduction[row:row + missions.n_envs, t] = result.entropy_reduction
                 row += missions.n_envs
         self.env_steps += e * t_steps
-        dones = np.zeros((e, t_steps), bool)
-        dones[:, -1] = True
         roi_entropy = np.concatenate([m.interest_entropy() for _, m in self.groups]) / np.maximum(interest_totals, 1e-12)
-        return (EpisodeBatch(states, planes, features, masks, actions, rewards, dones),
-                {'team_reward': float(rewards.mean()), 'episode_return': float(rewards.sum(axis=1).mean()),
-                 'entropy_reduction': float(reduction.mean()), 'map_entropy': float(roi_entropy.mean())})
+        return {'team_reward': float(rewards.mean()), 'episode_return': float(rewards.sum(axis=1).mean()),
+                'entropy_reduction': float(reduction.mean()), 'map_entropy': float(roi_entropy.mean())}
 
     # -- validation --------------------------------------------------------------------------------------
     def evaluate(self) -> dict:
@@ -375,8 +376,13 @@ class Trainer:
         seeds = [VALIDATION_SEED_BASE + j for j in range(self.config.eval_missions)]
         team_policy = ActorTeamPolicy(self.policy, encode_chunk=self.config.encode_chunk)
         result: dict[str, float] = {}
+        worlds = dict(self.groups)
         for name in self.config.scenarios:
-            curves = run_missions(self.missions[name], team_policy, seeds, n_envs=min(len(seeds), 10), keep_maps=0)
+            # the collection world of the scenario when it is no larger than the validation set (its missions are
+            # reset before every collection round anyway): no second set of maps held while validating
+            world = worlds[name] if worlds[name].n_envs <= len(seeds) else None
+            curves = run_missions(self.missions[name], team_policy, seeds, n_envs=min(len(seeds), 10), keep_maps=0,
+                                  missions=world)
             result[f'{name}/roi_entropy'] = float(curves.final('roi_entropy').mean())
             result[f'{name}/f1'] = float(curves.final('f1').mean())
             result[f'{name}/return'] = float(curves.rewards.sum(axis=1).mean())
