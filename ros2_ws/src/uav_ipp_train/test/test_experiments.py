@@ -46,6 +46,19 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
     assert flown                                           # other mission count: flown again
     assert {r['missions'] for r in json.loads((out / 'evaluation.json').read_text())['rows']} == {3}
 
+    # a larger --cycles extends the finished runs, which keep their own exploration schedule
+    history = (out / 'runs' / 'strip_pca_s0' / 'history.csv').read_text().splitlines()
+    longer = list(common)
+    longer[common.index('--cycles') + 1] = '3'
+    assert experiments.main(longer + ['--no-evaluation']) == 0
+    for encoder in ('none', 'pca'):
+        run = out / 'runs' / f'strip_{encoder}_s0'
+        config = json.loads((run / 'config.json').read_text())['train']
+        assert (config['cycles'], config['eps_anneal_cycles']) == (3, 2)
+        rows = (run / 'history.csv').read_text().splitlines()
+        assert len(rows) == 1 + 3
+    assert rows[:3] == history[:3]                         # the first cycles are kept, not retrained
+
 
 def test_experiments_refuse_bad_input(tmp_path, capsys):
     assert experiments.main(['--out', str(tmp_path), '--mission', str(tmp_path / 'missing.yaml')]) == 2

@@ -77,13 +77,19 @@ def encoder_artifact(kind: str, scenario: str, out: Path, base: MissionConfig, *
 
 
 def train_run(run_dir: Path, config, progress: bool) -> Path:
-    """Train (or resume, or skip a finished) run; returns its best policy."""
+    """Train (or resume, or skip a finished) run; returns its best policy.
+
+    A run that finished fewer cycles than ``config.cycles`` is extended to them (a grid re-run with a larger
+    ``--cycles``). It keeps its own schedule: the exploration annealed over its first cycles stays at its final
+    value, where a fresh run of as many cycles would anneal over their same share. An early-stopped run stays
+    stopped."""
     checkpoint = run_dir / 'checkpoint.pt'
     if checkpoint.exists():
         state = read_checkpoint(checkpoint)
         if state['stopped'] or state['progress']['cycle'] >= config.cycles:
             return run_dir / 'policy.pt'
-        trainer = Trainer.resume(run_dir, progress=progress)
+        extend = config.cycles if config.cycles > state['config']['cycles'] else None
+        trainer = Trainer.resume(run_dir, cycles=extend, progress=progress)
     else:
         trainer = Trainer(config, run_dir, progress=progress)
     trainer.train()

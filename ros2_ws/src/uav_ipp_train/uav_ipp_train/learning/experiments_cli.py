@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog='\n'.join(__doc__.splitlines()[2:]))
     parser.add_argument('--out', required=True)
     parser.add_argument('--preset', choices=sorted(PRESETS), default='default')
-    parser.add_argument('--cycles', type=int, help='training cycles per run (default: the preset\'s)')
+    parser.add_argument('--cycles', type=int, help='training cycles per run (default: the preset\'s); a larger value '
+                        'than a finished run\'s extends it (experiments.train_run)')
     parser.add_argument('--scenarios', nargs='+', default=list(PAPER_SCENARIOS), choices=tuple(SCENARIOS))
     parser.add_argument('--encoders', nargs='+', default=list(ENCODERS), choices=('none', 'pca', 'ae', 'uae'))
     parser.add_argument('--mission', help='mission YAML (default: the packaged paper setup)')
