@@ -1,8 +1,9 @@
 """Benchmark COMA training per ADR encoder (none / pca / ae): cycle time, env-step cost, decision latency, RSS.
 
 * Wall time per training cycle (collect + learner update) and per 1,000 environment team-steps, for the
-  ``default`` preset's batch (15 missions per cycle, 4 UAVs, 14 steps), torch on 2 threads. Each encoder runs
-  in a fresh spawned process so its peak RSS (VmHWM) is its own.
+  ``default`` preset's batch (30 missions per cycle, 4 UAVs, 14 steps), torch on 2 threads. Each encoder runs
+  in a fresh spawned process so its peak RSS (VmHWM) is its own. ``--n-envs 10 30`` also times the batch
+  flown in rounds of fewer missions at a time (the same episodes per cycle; resident maps scale with it).
 * Actor decision latency per UAV on 1 thread, as the agent node decides: actor planes of one UAV
   (features.actor_planes) + its encoder inputs from the incrementally kept area grid
   (BeliefStack.area_channels) and the encoder (pca / ae only) + the actor forward + the masked choice
@@ -15,7 +16,7 @@ The pca / ae artifacts here are *unfitted* (random orthonormal components, an un
 fitted architecture): their compute cost does not depend on the weights, and the benchmark must not depend
 on a fitted model being present. Prints a table and writes ``bench-results/training.json``.
 
-    source scripts/env.sh && python bench/bench_training.py [--cycles 3] [--decisions 200]
+    source scripts/env.sh && python bench/bench_training.py [--cycles 3] [--decisions 200] [--n-envs 10 30]
 """
 from __future__ import annotations
 
@@ -56,11 +57,14 @@ def proc_status_mib(field: str) -> float:
         return next(int(line.split()[1]) for line in f if line.startswith(field + ':')) / 1024
 
 
-def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: int, queue) -> None:
+def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: int, n_envs: int | None,
+                    queue) -> None:
     """Spawned: build the default-preset trainer for one encoder, time `cycles` cycles after one warm-up."""
     from uav_ipp_train.learning.training import PRESETS, Trainer
 
     config = PRESETS['default'].replace(encoder=kind, encoder_path=encoder_path or '', threads=2)
+    if n_envs:
+        config = config.replace(n_envs=n_envs)
     trainer = Trainer(config, run_dir, tensorboard=False)
     trainer.train_cycle()                                    # warm-up: numba / torch first calls
     rows = [trainer.train_cycle() for _ in range(cycles)]
@@ -71,14 +75,14 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
                'collect_per_1000_team_steps_s': collect / team_steps * 1000,
                'cycle_per_1000_team_steps_s': (collect + update) / team_steps * 1000,
                'team_steps_per_cycle': team_steps, 'agent_samples_per_cycle': team_steps * trainer.n_agents,
-               'cycles_timed': cycles, 'peak_rss_mib': proc_status_mib('VmHWM')})
+               'cycles_timed': cycles, 'n_envs': config.n_envs, 'peak_rss_mib': proc_status_mib('VmHWM')})
 
 
-def run_training(kind: str, encoder_path: Path | None, run_dir: Path, cycles: int) -> dict:
+def run_training(kind: str, encoder_path: Path | None, run_dir: Path, cycles: int, n_envs: int | None = None) -> dict:
     spawn = multiprocessing.get_context('spawn')
     queue = spawn.Queue()
     worker = spawn.Process(target=training_worker, args=(kind, str(encoder_path) if encoder_path else None,
-                                                         str(run_dir), cycles, queue))
+                                                         str(run_dir), cycles, n_envs, queue))
     worker.start()
     try:
         stats = queue.get(timeout=1800)
@@ -175,17 +179,25 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--cycles', type=int, default=3, help='timed training cycles per encoder (after 1 warm-up)')
     parser.add_argument('--decisions', type=int, default=200, help='timed decisions per encoder')
+    parser.add_argument('--n-envs', type=int, nargs='+', help="missions flown at once (default: the preset's); "
+                        'the first value gives the main table, the others are timed beside it')
     args, _ = parser.parse_known_args(argv)
     from uav_ipp_agent.mission import load_mission
+    from uav_ipp_train.learning.training import PRESETS
 
     grid_size = load_mission().grid_size
+    sweep = args.n_envs or [PRESETS['default'].n_envs]
     figures: dict = {'config': {'preset': 'default', 'cycles': args.cycles, 'decisions': args.decisions,
-                                'train_threads': 2, 'decision_threads': 1}, 'encoders': {}}
+                                'train_threads': 2, 'decision_threads': 1, 'n_envs': sweep},
+                     'encoders': {}, 'by_n_envs': {}}
     with tempfile.TemporaryDirectory(prefix='bench-training-') as tmp:
         tmp = Path(tmp)
         paths = {kind: make_encoder_artifact(kind, tmp / f'{kind}.npz', grid_size) for kind in ENCODERS}
-        for kind in ENCODERS:
-            figures['encoders'][kind] = run_training(kind, paths[kind], tmp / f'run-{kind}', args.cycles)
+        for n_envs in sweep:    # encoders interleaved within one n_envs, so each ratio is from the same stretch
+            figures['by_n_envs'][str(n_envs)] = {
+                kind: run_training(kind, paths[kind], tmp / f'run-{kind}-{n_envs}', args.cycles, n_envs)
+                for kind in ENCODERS}
+        figures['encoders'] = figures['by_n_envs'][str(sweep[0])]
         latency = decision_latency(paths, args.decisions)
     for kind in ENCODERS:
         figures['encoders'][kind]['decision_ms'] = latency[f'decision_{kind}']
@@ -197,19 +209,20 @@ def main(argv=None) -> int:
                                     'encoder_inputs': latency['encoder_inputs'],
                                     'actor_forward_and_policy': latency['forward'],
                                     'actor_forward_and_policy_through_torch': latency['forward_torch']}
-    base = figures['encoders']['none']
-    for kind in ENCODERS:
-        entry = figures['encoders'][kind]
-        entry['cycle_time_vs_none'] = entry['cycle_s'] / base['cycle_s']
-        entry['meets_1_25x_cycle_target'] = entry['cycle_time_vs_none'] <= 1.25
-        entry['meets_500mib_rss_target'] = entry['peak_rss_mib'] <= 500
-    print(f"{'encoder':8} {'cycle s':>8} {'collect s':>9} {'update s':>9} {'s/1k steps':>10} {'x none':>7} "
-          f"{'decide ms':>9} {'peak MiB':>8}")
-    for kind in ENCODERS:
-        e = figures['encoders'][kind]
-        print(f"{kind:8} {e['cycle_s']:8.2f} {e['collect_s']:9.2f} {e['update_s']:9.2f} "
-              f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
-              f"{e['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}")
+    for runs in figures['by_n_envs'].values():
+        for kind in ENCODERS:
+            entry = runs[kind]
+            entry['cycle_time_vs_none'] = entry['cycle_s'] / runs['none']['cycle_s']
+            entry['meets_1_25x_cycle_target'] = entry['cycle_time_vs_none'] <= 1.25
+            entry['meets_500mib_rss_target'] = entry['peak_rss_mib'] <= 500
+    print(f"{'encoder':8} {'n_envs':>6} {'cycle s':>8} {'collect s':>9} {'update s':>9} {'s/1k steps':>10} "
+          f"{'x none':>7} {'decide ms':>9} {'peak MiB':>8}")
+    for runs in figures['by_n_envs'].values():
+        for kind in ENCODERS:
+            e = runs[kind]
+            print(f"{kind:8} {e['n_envs']:6d} {e['cycle_s']:8.2f} {e['collect_s']:9.2f} {e['update_s']:9.2f} "
+                  f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
+                  f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}")
     benchlib.write_report('training', figures)
     return 0
 
