@@ -328,6 +328,10 @@ class BatchedMissions:
         """(E,) interest-weighted entropy sum (bits) of the global maps, kept incrementally."""
         return self.stack.totals[self.global_maps, TOTAL_INTEREST_ENTROPY].copy()
 
+    def interest_totals(self) -> np.ndarray:
+        """(E,) float64 sum of each mission's interest weights (normalizes `interest_entropy`)."""
+        return np.array([float(self.stack.interest[env].sum()) for env in range(self.n_envs)])
+
     def metrics(self, env: int) -> dict:
         """Evaluation metrics of one mission's global map against its ground truth."""
         return mission_metrics(self.global_logodds(env), self.truth[env], self.stack.interest[env],

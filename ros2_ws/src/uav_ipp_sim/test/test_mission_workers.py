@@ -1,0 +1,101 @@
+"""MissionWorkers: missions stepped by worker processes give BatchedMissions' arrays bit for bit; failures of
+a worker become clear WorkerErrors; nothing is left in /dev/shm."""
+import glob
+
+import numpy as np
+import pytest
+
+from uav_ipp_agent.mission import apply_overrides, load_mission
+from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_sim.mission_workers import MissionWorkers, WorkerError
+
+OBSERVATIONS = ('action_masks', 'actor_observations', 'critic_state', 'interest_entropy', 'interest_totals')
+
+
+@pytest.fixture(scope='module')
+def configs():
+    base = load_mission()
+    return base, apply_overrides(base, ['scenario.name=corner'])
+
+
+def leftover_buffers() -> list[str]:
+    return glob.glob('/dev/shm/uav-ipp-missions-*')
+
+
+def fly_and_record(world, seeds, steps: int) -> dict[str, list[np.ndarray]]:
+    """Reset, then `steps` steps with random allowed actions drawn from a fixed generator; every output."""
+    rng = np.random.default_rng(7)
+    world.reset(seeds)
+    record: dict[str, list[np.ndarray]] = {}
+
+    def keep(name, value):
+        record.setdefault(name, []).append(np.asarray(value))
+
+    for _ in range(steps):
+        for name in OBSERVATIONS:
+            keep(name, getattr(world, name)())
+        keep('encoder_inputs', world.encoder_inputs(32))
+        masks = world.action_masks()
+        result = world.step(np.argmax(rng.random(masks.shape) * masks, axis=-1))
+        for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction'):
+            keep(name, getattr(result, name))
+    return record
+
+
+def test_worker_processes_step_the_same_missions_bit_for_bit(configs):
+    strip, corner = configs
+    seeds = [11, 12, 13, 14, 15]
+    before = set(leftover_buffers())
+    with MissionWorkers([(strip, 5), (corner, 1)], workers=2) as pool:
+        assert set(leftover_buffers()) == before   # the buffers' names are gone once the workers mapped them
+        for config, world, world_seeds in ((strip, pool.world(0), seeds), (corner, pool.world(1), [21])):
+            expected = fly_and_record(BatchedMissions(config, len(world_seeds)), world_seeds, config.budget)
+            got = fly_and_record(world, world_seeds, config.budget)
+            assert expected.keys() == got.keys()
+            for name in expected:
+                for step, (a, b) in enumerate(zip(expected[name], got[name])):
+                    assert a.dtype == b.dtype and np.array_equal(a, b), f'{name} differs at step {step}'
+        # observations are copies: the next step does not change what a caller holds
+        held = pool.world(0).actor_observations()
+        copy = held.copy()
+        pool.world(0).reset(seeds)
+        assert np.array_equal(held, copy)
+
+
+def test_a_failing_call_is_a_worker_error_and_the_pool_goes_on(configs):
+    strip, _ = configs
+    with MissionWorkers([(strip, 2)], workers=2) as pool:
+        world = pool.world(0)
+        world.reset([1, 2])
+        for _ in range(strip.budget):
+            world.step(np.zeros((2, strip.n_agents), np.int64))
+        with pytest.raises(WorkerError, match='reset it first'):
+            world.step(np.zeros((2, strip.n_agents), np.int64))
+        world.reset([1, 2])   # the workers are still serving
+        assert world.step(np.zeros((2, strip.n_agents), np.int64)).rewards.shape == (2,)
+        with pytest.raises(ValueError, match='every mission'):
+            world.reset([3], envs=[0])
+
+
+def test_a_dead_worker_is_named_and_closing_twice_is_harmless(configs):
+    strip, _ = configs
+    before = set(leftover_buffers())
+    pool = MissionWorkers([(strip, 2)], workers=2)
+    pool.world(0).reset([1, 2])
+    pool._processes[1].kill()
+    pool._processes[1].join(timeout=10)
+    with pytest.raises(WorkerError, match='worker 1'):
+        pool.world(0).reset([1, 2])
+    pool.close()
+    pool.close()
+    with pytest.raises(WorkerError, match='closed'):
+        pool.world(0).critic_state()
+    assert set(leftover_buffers()) == before
+
+
+def test_bad_worker_counts_are_rejected(configs):
+    strip, _ = configs
+    with pytest.raises(ValueError, match='workers'):
+        MissionWorkers([(strip, 2)], workers=0)
+    with pytest.raises(ValueError, match='at least one mission'):
+        MissionWorkers([(strip, 0)], workers=2)

@@ -1,0 +1,262 @@
+"""Batched missions stepped by worker processes, one per core: what `BatchedMissions` does, on every core.
+
+numba's threads share one step's kernels between the cores (`bench_env`: ~1.5x on 2), but the noise draws,
+the increment tables, the masks and the Python between kernels stay on one. A worker process per core runs
+every part of a step for its own missions at once. `MissionWorkers` starts W processes; each holds a slice
+of every world it serves (contiguous missions, one `BatchedMissions` per slice, 1 numba thread), and
+`MissionWorkers.world(i)` is world i's stepping and observation surface: `reset`, `step`, `action_masks`,
+`actor_observations`, `critic_state`, `encoder_inputs`, `interest_entropy`, `interest_totals`. Every call goes
+to the workers holding a slice of that world at once and their answers are joined in mission order. The
+observations of every step (actor planes, critic state, masks: ~1.6 MB at 64 missions) are written by the
+workers into a memory-mapped buffer per world instead of being pickled through the pipes (~2 ms per MB here);
+the buffers' files are unlinked once every worker has mapped them, so nothing is left behind however the
+processes end.
+
+A mission's results do not depend on the batch it flies in, the slot or the thread count, so a world
+stepped by any number of workers gives the same arrays as one `BatchedMissions` of all its missions, bit
+for bit (uav_ipp_sim/test/test_mission_workers.py). Workers are started with 'spawn' (a fork of a process
+that runs torch or numba threads can deadlock), exit when their pipe closes (so they end with the process
+that started them, however it ends) and a worker that dies or fails turns into a `WorkerError` naming it.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import tempfile
+import traceback
+import weakref
+from typing import Sequence
+
+import numpy as np
+
+from uav_ipp_agent.features import ACTOR_PLANES, CRITIC_PLANES, PlanningGrid
+from uav_ipp_agent.lattice import N_ACTIONS
+from uav_ipp_agent.mission import MissionConfig
+
+from .batched_world import StepResult
+
+
+class WorkerError(RuntimeError):
+    """A mission worker process died or raised."""
+
+
+def output_shapes(config: MissionConfig, n_envs: int) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Shape and dtype of the per-step observations a world's buffer holds, by method name."""
+    grid = PlanningGrid(config).shape
+    n = config.n_agents
+    return {'actor_observations': ((n_envs, n, len(ACTOR_PLANES), *grid), np.float32),
+            'critic_state': ((n_envs, len(CRITIC_PLANES), *grid), np.float32),
+            'action_masks': ((n_envs, n, N_ACTIONS), np.bool_)}
+
+
+def _map_outputs(path: str, config: MissionConfig, n_envs: int, mode: str) -> dict[str, np.ndarray]:
+    """Views, by method, into one world's observation buffer file (laid out in output_shapes' order)."""
+    views, offset = {}, 0
+    for method, (shape, dtype) in output_shapes(config, n_envs).items():
+        views[method] = np.memmap(path, dtype=dtype, mode=mode, offset=offset, shape=shape)
+        offset += int(np.prod(shape)) * np.dtype(dtype).itemsize
+    return views
+
+
+def _buffer_bytes(config: MissionConfig, n_envs: int) -> int:
+    shapes = output_shapes(config, n_envs).values()
+    return sum(int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in shapes)
+
+
+def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, str]]) -> None:
+    """Worker loop: hold one BatchedMissions per world slice (config, world's missions, first, count, buffer) and
+    answer (world, method, args); observations go into the world's buffer, the rest back through the pipe."""
+    import numba
+
+    from .batched_world import BatchedMissions
+    numba.set_num_threads(1)   # the other cores run the other workers
+    missions, outputs = [], []
+    for config, n_world, first, n, path in worlds:
+        missions.append(BatchedMissions(config, n) if n else None)
+        views = _map_outputs(path, config, n_world, 'r+') if n else {}
+        outputs.append({method: view[first:first + n] for method, view in views.items()})
+    conn.send(('ready', None))
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):   # the process that started us is gone
+            return
+        if request is None:
+            return
+        world, method, args = request
+        try:
+            result = getattr(missions[world], method)(*args)
+            if method in outputs[world]:
+                outputs[world][method][...] = result
+                result = None
+            conn.send(('ok', result))
+        except Exception:   # noqa: BLE001 - sent back and raised there as a WorkerError
+            conn.send(('error', traceback.format_exc()))
+
+
+class MissionWorkers:
+    """W worker processes holding, for each world (config, n_envs), a contiguous slice of its missions."""
+
+    def __init__(self, worlds: Sequence[tuple[MissionConfig, int]], workers: int, start_timeout: float = 120.0):
+        if workers < 1:
+            raise ValueError(f'workers must be >= 1, got {workers}')
+        if not worlds or any(n < 1 for _, n in worlds):
+            raise ValueError('MissionWorkers needs at least one world of at least one mission')
+        self.workers = workers
+        # slices[w][i] = the missions of world i that worker w holds (may be empty for small worlds)
+        self.slices = [[part for part in np.array_split(np.arange(n), workers)] for _, n in worlds]
+        shm = '/dev/shm' if os.path.isdir('/dev/shm') else None
+        paths = []
+        for config, n in worlds:
+            fd, path = tempfile.mkstemp(prefix='uav-ipp-missions-', dir=shm)
+            os.ftruncate(fd, _buffer_bytes(config, n))
+            os.close(fd)
+            paths.append(path)
+        self._worlds = [WorkerWorld(self, i, config, n, _map_outputs(paths[i], config, n, 'r'))
+                        for i, (config, n) in enumerate(worlds)]
+        context = multiprocessing.get_context('spawn')
+        self._conns, self._processes = [], []
+        self._finalizer = weakref.finalize(self, _shutdown, self._conns, self._processes, paths)
+        for w in range(workers):
+            parent, child = context.Pipe()
+            held = [(config, n, int(self.slices[i][w][0]) if len(self.slices[i][w]) else 0, len(self.slices[i][w]),
+                     paths[i]) for i, (config, n) in enumerate(worlds)]
+            process = context.Process(target=_serve, name=f'uav-ipp-missions-{w}', daemon=True, args=(child, held))
+            process.start()
+            child.close()
+            self._conns.append(parent)
+            self._processes.append(process)
+        try:
+            for w, conn in enumerate(self._conns):
+                if not conn.poll(start_timeout):
+                    raise WorkerError(f'mission worker {w} did not start within {start_timeout:.0f} s')
+                self._receive(w)
+        except WorkerError:
+            self.close()
+            raise
+        _unlink(paths)   # every worker has mapped the buffers: the mappings outlive the names
+
+    def world(self, index: int) -> 'WorkerWorld':
+        return self._worlds[index]
+
+    def call(self, world: int, method: str, per_worker_args: Sequence[tuple]) -> list:
+        """Send `method` with each worker's args to the workers holding part of `world`; their answers.
+
+        Every asked worker's answer is read before an error is raised, so a call that fails in a worker
+        leaves the pool usable; a worker that died closes the pool (its missions are lost)."""
+        if not self._finalizer.alive:
+            raise WorkerError('the mission workers are closed')
+        holders = [w for w in range(self.workers) if len(self.slices[world][w])]
+        for w, args in zip(holders, per_worker_args):
+            try:
+                self._conns[w].send((world, method, args))
+            except (BrokenPipeError, OSError) as error:
+                self.close()
+                raise WorkerError(f'mission worker {w} is gone ({error}); the pool is closed') from None
+        answers, failures = [], []
+        for w in holders:
+            try:
+                answers.append(self._receive(w))
+            except WorkerError as error:
+                failures.append(error)
+        if failures:
+            raise failures[0]
+        return answers
+
+    def _receive(self, w: int):
+        try:
+            status, value = self._conns[w].recv()
+        except (EOFError, OSError):
+            code = self._processes[w].exitcode
+            self.close()
+            raise WorkerError(f'mission worker {w} died (exit code {code}); the pool is closed') from None
+        if status == 'error':
+            raise WorkerError(f'mission worker {w} failed:\n{value}')
+        return value
+
+    def close(self) -> None:
+        """Stop the workers (also at garbage collection and interpreter exit)."""
+        self._finalizer()
+
+    def __enter__(self) -> 'MissionWorkers':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _unlink(paths) -> None:
+    for path in paths:
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+
+
+def _shutdown(conns, processes, paths) -> None:
+    _unlink(paths)
+    for conn in conns:
+        try:
+            conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+    for process in processes:
+        process.join(timeout=10)
+        if process.is_alive():
+            process.terminate()
+            process.join(timeout=5)
+    for conn in conns:
+        conn.close()
+
+
+class WorkerWorld:
+    """One world of a MissionWorkers pool: BatchedMissions' stepping and observation calls over its workers."""
+
+    def __init__(self, pool: MissionWorkers, index: int, config: MissionConfig, n_envs: int,
+                 outputs: dict[str, np.ndarray]):
+        self._pool, self._index, self._outputs = pool, index, outputs
+        self.config, self.n_envs = config, n_envs
+        self.n_agents, self.budget = config.n_agents, config.budget
+        self.grid = PlanningGrid(config)
+
+    def _parts(self) -> list[np.ndarray]:
+        return [part for part in self._pool.slices[self._index] if len(part)]
+
+    def reset(self, seeds, envs=None) -> None:
+        """Start new missions with `seeds` in every mission (`envs` other than all is not served)."""
+        if envs is not None and not np.array_equal(np.atleast_1d(envs), np.arange(self.n_envs)):
+            raise ValueError('WorkerWorld.reset resets every mission of the world')
+        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (self.n_envs,))
+        self._pool.call(self._index, 'reset', [(seeds[part],) for part in self._parts()])
+
+    def step(self, actions) -> StepResult:
+        """One team step of every mission with actions (E, N)."""
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs, self.n_agents)
+        results = self._pool.call(self._index, 'step', [(actions[part],) for part in self._parts()])
+        return StepResult(*(np.concatenate([getattr(r, name) for r in results])
+                            for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction')))
+
+    def _joined(self, method: str, *args) -> np.ndarray:
+        parts = self._parts()
+        answers = self._pool.call(self._index, method, [args] * len(parts))
+        if method in self._outputs:   # written into the buffer; a copy, as BatchedMissions returns new arrays
+            return np.array(self._outputs[method])
+        return np.concatenate(answers)
+
+    def action_masks(self) -> np.ndarray:
+        return self._joined('action_masks')
+
+    def actor_observations(self) -> np.ndarray:
+        return self._joined('actor_observations')
+
+    def critic_state(self) -> np.ndarray:
+        return self._joined('critic_state')
+
+    def encoder_inputs(self, size: int) -> np.ndarray:
+        return self._joined('encoder_inputs', size)
+
+    def interest_entropy(self) -> np.ndarray:
+        return self._joined('interest_entropy')
+
+    def interest_totals(self) -> np.ndarray:
+        return self._joined('interest_totals')
