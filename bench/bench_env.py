@@ -4,17 +4,19 @@ A team step is what training does per step of E missions: random masked actions,
 measurements, belief updates of every agent map and the global map, reward), the actor observations
 (E, N, 13, 11, 11) and the critic state (E, 5, 11, 11). Missions run the mission YAML's defaults
 (4 UAVs, 493 x 493 maps, budget 14). Every configuration runs with 1 and with 2 numba threads in the
-same process (`numba.set_num_threads`), in alternating episodes on the same missions, so the two
-columns see the same machine load. The machine is shared: each figure is the fastest of its episodes
+same process (`numba.set_num_threads`) and with 2 worker processes of 1 thread each
+(`uav_ipp_sim.mission_workers`, every part of a step on every core), in alternating episodes on the same
+missions, so the columns see the same machine load. The machine is shared: each figure is the fastest of its episodes
 (the least disturbed one), with the median beside it; CPU seconds of the process are reported too.
 
-Figures per (threads, E):
+Figures per (threads or workers, E):
 - team-steps/s in steady state (steps only) and per episode including `reset` (terrain, start poses,
   first measurement: what a training loop sees, and what the reference's 7.4 team-steps/s includes),
   and team steps per CPU-second of the process;
 - the split of the steady-state time per team step: sensor (noise draws + classification), map update
   (the belief kernel), features (actor observations + critic state), other (moves, masks, comms,
-  increments, Python);
+  increments, Python); with workers the parts run in the worker processes and only features (the
+  observation calls, with their transfer) and the total are timed;
 - memory per env of the batched form: bytes of its arrays, and the RSS growth of building + running it.
 
     source scripts/env.sh && python bench/bench_env.py            # default, ~1-2 minutes
@@ -42,11 +44,13 @@ from benchlib import write_report  # noqa: E402
 
 from uav_ipp_agent.mission import load_mission  # noqa: E402
 from uav_ipp_sim.batched_world import BatchedMissions  # noqa: E402
+from uav_ipp_sim.mission_workers import MissionWorkers  # noqa: E402
 
 # The IROS 2023 reference code on this machine (docs/mission-parameters.md, "Reference speed").
 REFERENCE_TEAM_STEPS_PER_S = 7.4            # with ground-truth generation
 REFERENCE_TEAM_STEPS_PER_S_NO_TRUTH = 8.7   # without
 TARGET_BATCHED_TEAM_STEPS_PER_S = 2000.0     # issue 3
+TARGET_TWO_CORES_TEAM_STEPS_PER_S = 5000.0   # issue 15, E = 64 on 2 cores
 PARTS = ('sensor', 'map_update', 'features', 'other')
 
 
@@ -95,14 +99,18 @@ def random_masked_actions(masks: np.ndarray, rng: np.random.Generator) -> np.nda
     return np.argmax(rng.random(masks.shape) * masks, axis=-1)
 
 
-def run_episode(missions: BatchedMissions, timer: PartTimer, seeds: np.ndarray, rng) -> dict:
-    """One timed episode of every mission: reset, then `budget` team steps with observations."""
+def run_episode(missions, timer: PartTimer | None, seeds: np.ndarray, rng) -> dict:
+    """One timed episode of every mission: reset, then `budget` team steps with observations.
+
+    `missions` is a BatchedMissions (with its PartTimer) or a MissionWorkers world (timer None: its parts run
+    in the workers, so only the total and the features call are timed here)."""
     budget = missions.budget
     start = time.perf_counter()
     missions.reset(seeds)
     reset_seconds = time.perf_counter() - start
-    timer.reset()
-    timer.enabled = True
+    if timer is not None:
+        timer.reset()
+        timer.enabled = True
     policy = features = 0.0
     cpu_start = time.process_time()
     wall_start = time.perf_counter()
@@ -118,9 +126,13 @@ def run_episode(missions: BatchedMissions, timer: PartTimer, seeds: np.ndarray, 
         policy += t1 - t0
     steps_seconds = time.perf_counter() - wall_start
     cpu_seconds = time.process_time() - cpu_start
-    timer.enabled = False
-    parts = dict(timer.seconds, features=features)
-    parts['other'] = steps_seconds - sum(parts.values())
+    if timer is None:
+        parts = dict.fromkeys(PARTS[:-1], float('nan'))
+    else:
+        timer.enabled = False
+        parts = dict(timer.seconds)
+    parts['features'] = features
+    parts['other'] = steps_seconds - sum(v for v in parts.values() if v == v)
     return {'steps_s': steps_seconds, 'reset_s': reset_seconds, 'cpu_s': cpu_seconds, 'policy_s': policy,
             'parts_s': parts}
 
@@ -148,9 +160,10 @@ def summarize(n_envs: int, budget: int, samples: list[dict]) -> dict:
     }
 
 
-def run_batch_size(config, n_envs: int, thread_counts, episodes: int, seed: int) -> list[dict]:
-    """Every thread count on the same E missions, in alternating episodes so that the machine's
-    load affects them alike; plus the memory of the batched form."""
+def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: int, seed: int) -> list[dict]:
+    """Every thread count (one process) and every worker count (`MissionWorkers`, 1 numba thread each) on
+    the same E missions, in alternating episodes so that the machine's load affects them alike; plus the
+    memory of the batched form."""
     gc.collect()
     rss_before = rss_bytes()
     missions = BatchedMissions(config, n_envs)
@@ -164,16 +177,33 @@ def run_batch_size(config, n_envs: int, thread_counts, episodes: int, seed: int)
     array_bytes = sum(array.nbytes for array in (
         missions.stack.logodds, missions.stack.pooled, missions.stack.totals, missions.stack.interest,
         missions.truth, missions.seen, missions.nodes, missions.links, missions.bounds, missions.remaining))
-    samples = {threads: [] for threads in thread_counts}
-    for episode in range(episodes):
-        for threads in thread_counts:
-            numba.set_num_threads(threads)
-            samples[threads].append(run_episode(missions, timer, seeds + (episode + 1) * n_envs, rng))
+    pools = {w: MissionWorkers([(config, n_envs)], w) for w in worker_counts if w <= n_envs}
+    for pool in pools.values():
+        run_episode(pool.world(0), None, seeds, rng)
+    runs = [('threads', threads) for threads in thread_counts] + [('workers', w) for w in pools]
+    samples = {run: [] for run in runs}
+    try:
+        for episode in range(episodes):
+            episode_seeds = seeds + (episode + 1) * n_envs
+            for run in runs:
+                kind, count = run
+                if kind == 'threads':
+                    numba.set_num_threads(count)
+                    samples[run].append(run_episode(missions, timer, episode_seeds, rng))
+                else:
+                    samples[run].append(run_episode(pools[count].world(0), None, episode_seeds, rng))
+    finally:
+        for pool in pools.values():
+            pool.close()
     results = []
-    for threads in thread_counts:
-        figures = summarize(n_envs, config.budget, samples[threads])
-        figures.update(numba_threads=threads, array_bytes_per_env=array_bytes / n_envs,
+    for kind, count in runs:
+        figures = summarize(n_envs, config.budget, samples[(kind, count)])
+        figures.update(mode='in_process' if kind == 'threads' else 'worker_processes',
+                       numba_threads=count if kind == 'threads' else 1, workers=count if kind == 'workers' else 0,
+                       array_bytes_per_env=array_bytes / n_envs,
                        rss_delta_bytes_per_env=(rss_after - rss_before) / n_envs)
+        if kind == 'workers':   # the work runs in the workers: this process's CPU time says nothing
+            figures.update(team_steps_per_cpu_s=None, cpu_us_per_team_step=None)
         results.append(figures)
     del missions, timer
     gc.collect()
@@ -185,54 +215,76 @@ def main(argv=None) -> int:
     parser.add_argument('--envs', type=int, nargs='+', default=[1, 16, 64], help='batch sizes E')
     parser.add_argument('--episodes', type=int, default=4,
                         help='timed episodes per configuration (more for small E)')
-    parser.add_argument('--threads', type=int, nargs='+', default=[1, 2], help='numba thread counts')
+    parser.add_argument('--threads', type=int, nargs='+', default=[1, 2], help='numba thread counts (one process)')
+    parser.add_argument('--workers', type=int, nargs='*', default=[2],
+                        help='worker process counts (MissionWorkers, 1 numba thread each); none to skip')
     parser.add_argument('--seed', type=int, default=1)
     args = parser.parse_args(argv)
     if max(args.threads) > numba.config.NUMBA_NUM_THREADS:
         parser.error(f'--threads {max(args.threads)} > NUMBA_NUM_THREADS={numba.config.NUMBA_NUM_THREADS}')
     config = load_mission()
     print(f'bench_env: {config.n_agents} UAVs, {config.grid_size}x{config.grid_size} maps, budget {config.budget}; '
-          f'E = {args.envs}, numba threads {args.threads}, {args.episodes} timed episodes each')
+          f'E = {args.envs}, numba threads {args.threads}, worker processes {args.workers}, {args.episodes} timed '
+          'episodes each')
     BatchedMissions(config, 1).reset([0])  # compile / load every kernel before timing anything
+
+    def label(r: dict) -> str:
+        return f'{r["workers"]} workers' if r['workers'] else f'{r["numba_threads"]} thread' + (
+            's' if r['numba_threads'] > 1 else '')
+
+    def us(value) -> str:
+        return '-' if value != value else f'{value:.0f}'
 
     results = []
     for n_envs in args.envs:
         # small batches: more episodes, so that every figure rests on >= ~400 team steps
         episodes = max(args.episodes, -(-400 // (n_envs * config.budget)))
-        for figures in run_batch_size(config, n_envs, args.threads, episodes, args.seed):
+        for figures in run_batch_size(config, n_envs, args.threads, args.workers, episodes, args.seed):
             results.append(figures)
-            split = ' '.join(f'{part} {figures["us_per_team_step"][part]:6.1f}' for part in PARTS)
-            print(f'  threads {figures["numba_threads"]} E {n_envs:4d}: {figures["team_steps_per_s"]:8.1f} '
+            split = ' '.join(f'{part} {us(figures["us_per_team_step"][part]):>5}' for part in PARTS)
+            per_cpu = figures['team_steps_per_cpu_s']
+            print(f'  {label(figures):>10} E {n_envs:4d}: {figures["team_steps_per_s"]:8.1f} '
                   f'team-steps/s (median {figures["team_steps_per_s_median"]:7.1f}, with reset '
-                  f'{figures["team_steps_per_s_with_reset"]:7.1f}, {figures["team_steps_per_cpu_s"]:7.1f} '
-                  f'per CPU-s) | us/team-step: {split}')
+                  f'{figures["team_steps_per_s_with_reset"]:7.1f}, '
+                  f'{"-" if per_cpu is None else f"{per_cpu:.1f}"} per CPU-s) | us/team-step: {split}')
 
     best = max((r for r in results if r['n_envs'] > 1), key=lambda r: r['team_steps_per_s'], default=None)
     print()
-    print('| threads | E | team-steps/s | with reset | per CPU-s | x reference (7.4) | sensor us | '
+    print('| run | E | team-steps/s | with reset | per CPU-s | x reference (7.4) | sensor us | '
           'map update us | features us | other us | array MiB/env | RSS MiB/env |')
     print('|---|---|---|---|---|---|---|---|---|---|---|---|')
     for r in results:
-        us = r['us_per_team_step']
-        print(f'| {r["numba_threads"]} | {r["n_envs"]} | {r["team_steps_per_s"]:.0f} | '
-              f'{r["team_steps_per_s_with_reset"]:.0f} | {r["team_steps_per_cpu_s"]:.0f} | '
+        part = r['us_per_team_step']
+        per_cpu = '-' if r['team_steps_per_cpu_s'] is None else f'{r["team_steps_per_cpu_s"]:.0f}'
+        print(f'| {label(r)} | {r["n_envs"]} | {r["team_steps_per_s"]:.0f} | '
+              f'{r["team_steps_per_s_with_reset"]:.0f} | {per_cpu} | '
               f'{r["team_steps_per_s_with_reset"] / REFERENCE_TEAM_STEPS_PER_S:.0f} | '
-              f'{us["sensor"]:.0f} | {us["map_update"]:.0f} | {us["features"]:.0f} | {us["other"]:.0f} | '
+              f'{us(part["sensor"])} | {us(part["map_update"])} | {us(part["features"])} | {us(part["other"])} | '
               f'{r["array_bytes_per_env"] / 2**20:.1f} | {r["rss_delta_bytes_per_env"] / 2**20:.1f} |')
     verdict = {}
     if best is not None:
         met = best['team_steps_per_s'] >= TARGET_BATCHED_TEAM_STEPS_PER_S
         met_with_reset = best['team_steps_per_s_with_reset'] >= TARGET_BATCHED_TEAM_STEPS_PER_S
-        verdict = {'best_batched': {k: best[k] for k in ('numba_threads', 'n_envs', 'team_steps_per_s',
-                                                         'team_steps_per_s_with_reset')},
+        verdict = {'best_batched': {k: best[k] for k in ('mode', 'numba_threads', 'workers', 'n_envs',
+                                                         'team_steps_per_s', 'team_steps_per_s_with_reset')},
                    'target_team_steps_per_s': TARGET_BATCHED_TEAM_STEPS_PER_S,
                    'target_met_steady_state': met, 'target_met_with_reset': met_with_reset}
+        for r in results:   # issue 15: both cores, >= 5,000 team-steps/s at E = 64
+            if r['n_envs'] == 64 and r['workers'] == 2:
+                verdict['two_workers_at_64'] = {'team_steps_per_s': r['team_steps_per_s'],
+                                                'target': TARGET_TWO_CORES_TEAM_STEPS_PER_S,
+                                                'met': r['team_steps_per_s'] >= TARGET_TWO_CORES_TEAM_STEPS_PER_S}
         print(f'\nbest batched: {best["team_steps_per_s"]:.0f} team-steps/s steady state '
-              f'({best["team_steps_per_s_with_reset"]:.0f} with reset) at E={best["n_envs"]}, '
-              f'{best["numba_threads"]} thread(s): target {TARGET_BATCHED_TEAM_STEPS_PER_S:.0f} '
+              f'({best["team_steps_per_s_with_reset"]:.0f} with reset) at E={best["n_envs"]}, {label(best)}: '
+              f'target {TARGET_BATCHED_TEAM_STEPS_PER_S:.0f} '
               f'{"MET" if met else "NOT met"} (with reset: {"met" if met_with_reset else "not met"}); '
               f'{best["team_steps_per_s_with_reset"] / REFERENCE_TEAM_STEPS_PER_S:.0f}x the reference code\'s '
               f'{REFERENCE_TEAM_STEPS_PER_S} team-steps/s')
+        for_one = {r['mode'] + str(r['workers'] or r['numba_threads']): r['team_steps_per_s']
+                   for r in results if r['n_envs'] == best['n_envs']}
+        if 'in_process1' in for_one:
+            print('same E, same run, x 1 thread: ' + ', '.join(f'{k} {v / for_one["in_process1"]:.2f}x'
+                                                              for k, v in for_one.items()))
     write_report('env', {
         'config': {'n_agents': config.n_agents, 'grid_size': config.grid_size, 'budget': config.budget,
                    'comm_range': config.comms.range},
