@@ -58,16 +58,20 @@ def proc_status_mib(field: str) -> float:
 
 
 def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: int, n_envs: int | None,
-                    queue) -> None:
+                    workers: int, queue) -> None:
     """Spawned: build the default-preset trainer for one encoder, time `cycles` cycles after one warm-up."""
+    import resource
+
     from uav_ipp_train.learning.training import PRESETS, Trainer
 
-    config = PRESETS['default'].replace(encoder=kind, encoder_path=encoder_path or '', threads=2)
+    config = PRESETS['default'].replace(encoder=kind, encoder_path=encoder_path or '', threads=2, workers=workers)
     if n_envs:
         config = config.replace(n_envs=n_envs)
     trainer = Trainer(config, run_dir, tensorboard=False)
     trainer.train_cycle()                                    # warm-up: numba / torch first calls
     rows = [trainer.train_cycle() for _ in range(cycles)]
+    trainer.close()
+    worker_peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024 if workers > 1 else 0.0
     team_steps = config.episodes_per_cycle * trainer.budget
     collect = float(np.median([r['collect_s'] for r in rows]))
     update = float(np.median([r['update_s'] for r in rows]))
@@ -75,14 +79,16 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
                'collect_per_1000_team_steps_s': collect / team_steps * 1000,
                'cycle_per_1000_team_steps_s': (collect + update) / team_steps * 1000,
                'team_steps_per_cycle': team_steps, 'agent_samples_per_cycle': team_steps * trainer.n_agents,
-               'cycles_timed': cycles, 'n_envs': config.n_envs, 'peak_rss_mib': proc_status_mib('VmHWM')})
+               'cycles_timed': cycles, 'n_envs': config.n_envs, 'workers': workers,
+               'peak_rss_mib': proc_status_mib('VmHWM'), 'largest_mission_worker_peak_rss_mib': worker_peak})
 
 
-def run_training(kind: str, encoder_path: Path | None, run_dir: Path, cycles: int, n_envs: int | None = None) -> dict:
+def run_training(kind: str, encoder_path: Path | None, run_dir: Path, cycles: int, n_envs: int | None = None,
+                 workers: int = 1) -> dict:
     spawn = multiprocessing.get_context('spawn')
     queue = spawn.Queue()
     worker = spawn.Process(target=training_worker, args=(kind, str(encoder_path) if encoder_path else None,
-                                                         str(run_dir), cycles, n_envs, queue))
+                                                         str(run_dir), cycles, n_envs, workers, queue))
     worker.start()
     try:
         stats = queue.get(timeout=1800)
@@ -181,6 +187,9 @@ def main(argv=None) -> int:
     parser.add_argument('--decisions', type=int, default=200, help='timed decisions per encoder')
     parser.add_argument('--n-envs', type=int, nargs='+', help="missions flown at once (default: the preset's); "
                         'the first value gives the main table, the others are timed beside it')
+    parser.add_argument('--workers', type=int, nargs='*', default=[],
+                        help='also time collection in this many mission worker processes (train --workers), at the '
+                             'first --n-envs; peak RSS then is the trainer\'s, the largest worker\'s beside it')
     args, _ = parser.parse_known_args(argv)
     from uav_ipp_agent.mission import load_mission
     from uav_ipp_train.learning.training import PRESETS
@@ -198,6 +207,15 @@ def main(argv=None) -> int:
                 kind: run_training(kind, paths[kind], tmp / f'run-{kind}-{n_envs}', args.cycles, n_envs)
                 for kind in ENCODERS}
         figures['encoders'] = figures['by_n_envs'][str(sweep[0])]
+        figures['by_workers'] = {}
+        for workers in args.workers:
+            runs = {kind: run_training(kind, paths[kind], tmp / f'run-{kind}-w{workers}', args.cycles, sweep[0],
+                                       workers) for kind in ENCODERS}
+            for kind in ENCODERS:
+                runs[kind]['cycle_time_vs_in_process'] = runs[kind]['cycle_s'] / figures['encoders'][kind]['cycle_s']
+                runs[kind]['collect_time_vs_in_process'] = (runs[kind]['collect_s']
+                                                            / figures['encoders'][kind]['collect_s'])
+            figures['by_workers'][str(workers)] = runs
         latency = decision_latency(paths, args.decisions)
     for kind in ENCODERS:
         figures['encoders'][kind]['decision_ms'] = latency[f'decision_{kind}']
@@ -223,6 +241,13 @@ def main(argv=None) -> int:
             print(f"{kind:8} {e['n_envs']:6d} {e['cycle_s']:8.2f} {e['collect_s']:9.2f} {e['update_s']:9.2f} "
                   f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
                   f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}")
+    for workers, runs in figures['by_workers'].items():
+        for kind in ENCODERS:
+            e = runs[kind]
+            print(f"{kind:8} {e['n_envs']:6d} in {workers} mission workers: cycle {e['cycle_s']:.2f} s "
+                  f"({e['cycle_time_vs_in_process']:.2f}x in process), collect {e['collect_s']:.2f} s "
+                  f"({e['collect_time_vs_in_process']:.2f}x), peak RSS trainer {e['peak_rss_mib']:.0f} MiB, "
+                  f"largest worker {e['largest_mission_worker_peak_rss_mib']:.0f} MiB")
     benchlib.write_report('training', figures)
     return 0
 

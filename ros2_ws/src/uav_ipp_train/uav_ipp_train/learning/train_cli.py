@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument('--learner', choices=('coma', 'mappo'), help="coma (the paper's) or mappo")
     group.add_argument('--seed', type=int)
     group.add_argument('--threads', type=int, help='torch CPU threads')
+    group.add_argument('--workers', type=int,
+                       help='mission worker processes stepping the collection missions (default 1: in this process); '
+                            'the batches are the same for any count')
     group.add_argument('--n-envs', type=int, help='missions stepped at once')
     group.add_argument('--episodes-per-cycle', type=int)
     group.add_argument('--eval-every', type=int)
@@ -65,8 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _TRAIN_OVERRIDES = ('mission_path', 'scenarios', 'encoder', 'encoder_path', 'lookahead', 'imitation_cycles', 'cycles',
-                    'learner', 'seed', 'threads', 'n_envs', 'episodes_per_cycle', 'eval_every', 'eval_missions',
-                    'patience')
+                    'learner', 'seed', 'threads', 'workers', 'n_envs', 'episodes_per_cycle', 'eval_every',
+                    'eval_missions', 'patience')
 _COMA_OVERRIDES = ('data_passes', 'batch_size', 'actor_lr', 'imitation_coef')   # of the chosen learner
 
 
@@ -102,7 +105,10 @@ def main(argv: list[str] | None = None) -> int:
             if (Path(args.out) / 'checkpoint.pt').exists():
                 parser.error(f'{args.out} already holds a run: pass --resume {args.out} to continue it')
             trainer = Trainer(config, args.out, progress=not args.no_progress, tensorboard=not args.no_tensorboard)
-        summary = trainer.train()
+        try:
+            summary = trainer.train()
+        finally:
+            trainer.close()
         if args.export:
             policy_path = Path(summary['policy'])
             policy = ActorPolicy.load(policy_path)

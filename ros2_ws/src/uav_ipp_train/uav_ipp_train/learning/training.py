@@ -81,6 +81,7 @@ from uav_ipp_agent.encoders import library_versions, load_encoder
 from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
+from uav_ipp_sim.mission_workers import MissionWorkers
 from uav_ipp_sim.team_policies import ActorTeamPolicy, observe
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS, PAPER_SCENARIOS
 from uav_ipp_train.learning.coma import ComaConfig, ComaLearner, EpisodeBatch
@@ -137,6 +138,7 @@ class TrainConfig:
     min_delta: float = 0.0
     checkpoint_every: int = 50
     threads: int = 2
+    workers: int = 1                       # mission worker processes for collection (1: in process; same batches)
     encode_chunk: int = 256                # UAVs per encoder call
 
     def __post_init__(self):
@@ -155,7 +157,7 @@ class TrainConfig:
         if self.eval_metric not in EVAL_METRICS:
             raise ValueError(f'eval_metric must be one of {sorted(EVAL_METRICS)}, got {self.eval_metric!r}')
         for name in ('cycles', 'eval_every', 'eval_missions', 'eval_window', 'patience', 'checkpoint_every',
-                     'threads', 'encode_chunk', 'eps_anneal_cycles'):
+                     'threads', 'workers', 'encode_chunk', 'eps_anneal_cycles'):
             if getattr(self, name) < 1:
                 raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
 
@@ -267,8 +269,14 @@ class Trainer:
         self.base_mission = mission if mission is not None else load_mission(config.mission_path or None)
         self.missions = mission_configs(config, self.base_mission)
         shares = np.array_split(np.arange(config.n_envs), len(config.scenarios))
-        self.groups = [(name, BatchedMissions(self.missions[name], len(share)))
-                       for name, share in zip(config.scenarios, shares)]
+        self.mission_workers = None
+        if config.workers > 1:   # every scenario's missions split over the worker processes (mission_workers.py)
+            self.mission_workers = MissionWorkers([(self.missions[name], len(share))
+                                                   for name, share in zip(config.scenarios, shares)], config.workers)
+            self.groups = [(name, self.mission_workers.world(i)) for i, name in enumerate(config.scenarios)]
+        else:
+            self.groups = [(name, BatchedMissions(self.missions[name], len(share)))
+                           for name, share in zip(config.scenarios, shares)]
         self.n_agents = self.base_mission.n_agents
         self.budget = self.base_mission.budget
         grid_shape = self.groups[0][1].grid.shape
@@ -345,8 +353,7 @@ class Trainer:
             seeds = TRAIN_SEED_BASE + 10_000_000 * cfg.seed + self.episodes + np.arange(missions.n_envs)
             self.episodes += missions.n_envs
             missions.reset(seeds)
-        interest_totals = np.concatenate([[float(m.stack.interest[env].sum()) for env in range(m.n_envs)]
-                                          for _, m in self.groups])
+        interest_totals = np.concatenate([m.interest_totals() for _, m in self.groups])
         reduction = np.zeros((e, t_steps), np.float32)
         for t in range(t_steps):
             seen = [observe(m, self.policy, cfg.encode_chunk) for _, m in self.groups]
@@ -366,7 +373,8 @@ class Trainer:
                 reduction[row:row + missions.n_envs, t] = result.entropy_reduction
                 row += missions.n_envs
         self.env_steps += e * t_steps
-        roi_entropy = np.concatenate([m.interest_entropy() for _, m in self.groups]) / np.maximum(interest_totals, 1e-12)
+        roi_entropy = (np.concatenate([m.interest_entropy() for _, m in self.groups])
+                       / np.maximum(interest_totals, 1e-12))
         return {'team_reward': float(rewards.mean()), 'episode_return': float(rewards.sum(axis=1).mean()),
                 'entropy_reduction': float(reduction.mean()), 'map_entropy': float(roi_entropy.mean())}
 
@@ -380,7 +388,8 @@ class Trainer:
         for name in self.config.scenarios:
             # the collection world of the scenario when it is no larger than the validation set (its missions are
             # reset before every collection round anyway): no second set of maps held while validating
-            world = worlds[name] if worlds[name].n_envs <= len(seeds) else None
+            world = worlds[name] if isinstance(worlds[name], BatchedMissions) and worlds[name].n_envs <= len(seeds) \
+                else None
             curves = run_missions(self.missions[name], team_policy, seeds, n_envs=min(len(seeds), 10), keep_maps=0,
                                   missions=world)
             result[f'{name}/roi_entropy'] = float(curves.final('roi_entropy').mean())
@@ -453,6 +462,12 @@ class Trainer:
         return {'cycles': self.cycle, 'stopped_early': self.stopped, 'best': self.best,
                 'first_evaluation': self.evaluations[0], 'last_evaluation': self.evaluations[-1],
                 'policy': str(self.run_dir / 'policy.pt')}
+
+    def close(self) -> None:
+        """Stop the mission worker processes, if any (they also stop when the trainer is collected or the
+        process exits)."""
+        if self.mission_workers is not None:
+            self.mission_workers.close()
 
     # -- artifacts ---------------------------------------------------------------------------------------------
     def export_policy(self, path: Path, scores: Mapping[str, Any]) -> Path:
