@@ -10,7 +10,7 @@ from uav_ipp_sim.metrics import covered_area, f1_score, mission_metrics, rmse, r
 from uav_ipp_sim.team_policies import make_team_policy
 from uav_ipp_sim.world import held_out_seeds
 from uav_ipp_train.learning import evaluate_cli
-from uav_ipp_train.learning.evaluation import run_missions
+from uav_ipp_train.learning.evaluation import fly_policies, run_missions
 
 
 def test_metrics_on_hand_computable_maps():
@@ -64,6 +64,30 @@ def test_missions_fly_the_same_in_a_given_used_world():
         np.testing.assert_array_equal(values, reused.metrics[name])
     with pytest.raises(ValueError, match='another mission configuration'):
         run_missions(config.replace(budget=4), greedy, seeds, missions=world)
+
+
+def test_policies_flown_in_worker_processes_give_the_same_curves():
+    """fly_policies with 2 worker processes == in process, mission by mission: a seeded baseline, the greedy
+    planner and the shipped actor; 5 missions in worlds of 2 (a padded last chunk), maps kept across chunks."""
+    from uav_ipp_agent.onboard import DEFAULT_POLICY
+    config = load_mission().replace(budget=4)
+    jobs = {'random': (config, 'random', ''), 'greedy': (config, 'greedy', ''),
+            'coma': (config, 'coma', str(DEFAULT_POLICY))}
+    seeds = held_out_seeds(5)
+    done = []
+    serial = fly_policies(jobs, seeds, n_envs=2, keep_maps=3)
+    parallel = fly_policies(jobs, seeds, n_envs=2, keep_maps=3, workers=2, progress=done.append)
+    assert sum(done) == len(jobs) * len(seeds)
+    for key in jobs:
+        a, b = serial[key], parallel[key]
+        assert a.seeds == b.seeds == seeds
+        np.testing.assert_array_equal(a.paths, b.paths)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        for name, values in a.metrics.items():
+            np.testing.assert_array_equal(values, b.metrics[name])
+        assert len(a.final_logodds) == len(b.final_logodds) == 3
+        for x, y in zip(a.final_logodds + a.truth, b.final_logodds + b.truth):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_evaluate_cli_writes_table_csv_and_plots(tmp_path):

@@ -26,11 +26,12 @@ from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_sim.world import HELD_OUT_SEED_BASE, held_out_seeds
 from uav_ipp_train.learning.evaluation import (
+    fly_policies,
     markdown_paired_table,
     markdown_table,
     paired_comparisons,
-    run_missions,
     summary_rows,
+    usable_cores,
 )
 from uav_ipp_train.plots import plot_map_with_paths, plot_metric_curves
 
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--budget', type=int, help='actions per UAV (default: the mission file\'s)')
     parser.add_argument('--seed-base', type=int, default=HELD_OUT_SEED_BASE, help='first held-out seed')
     parser.add_argument('--envs', type=int, default=10, help='missions stepped at once')
+    parser.add_argument('--workers', type=int, default=usable_cores(),
+                        help='processes flying the missions, one per core (default: this machine\'s usable cores, '
+                             '%(default)s); the results are the same for any count')
     parser.add_argument('--out', default='runs/eval', help='output folder')
     parser.add_argument('--no-progress', action='store_true')
     return parser
@@ -59,8 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.missions < 1:
-        print('evaluate: --missions must be >= 1', file=sys.stderr)
+    if args.missions < 1 or args.workers < 1:
+        print('evaluate: --missions and --workers must be >= 1', file=sys.stderr)
         return 2
     try:
         base = apply_overrides(load_mission(args.mission), args.set)
@@ -79,21 +83,20 @@ def main(argv=None) -> int:
     seeds = held_out_seeds(args.missions, args.seed_base)
     results = {}
     total = len(args.scenarios) * len(policies) * len(seeds)
+    jobs = {(scenario, label): (configs[scenario], name, path)
+            for scenario in args.scenarios for label, (name, path) in policies.items()}
     with tqdm(total=total, unit='mission', disable=args.no_progress, desc='evaluate') as bar:
-        for scenario in args.scenarios:
-            config = configs[scenario]
-            for label, (name, path) in policies.items():
-                policy = make_team_policy(name, config, path)
-                results[(scenario, label)] = run_missions(config, policy, seeds, n_envs=args.envs,
-                                                          progress=bar.update)
-            plot_metric_curves({p: results[(scenario, p)] for p in policies},
-                               f'{scenario}: {len(seeds)} missions, {config.n_agents} UAVs, budget {config.budget}',
-                               out / f'curves_{scenario}.png')
-            for name in policies:
-                curves = results[(scenario, name)]
-                plot_map_with_paths(curves.truth[0], curves.final_logodds[0], curves.paths[0],
-                                    config.lattice_spacing, config.area_size,
-                                    f'{scenario} / {name} / seed {seeds[0]}', out / f'map_{scenario}_{name}.png')
+        results = fly_policies(jobs, seeds, n_envs=args.envs, workers=args.workers, progress=bar.update)
+    for scenario in args.scenarios:
+        config = configs[scenario]
+        plot_metric_curves({p: results[(scenario, p)] for p in policies},
+                           f'{scenario}: {len(seeds)} missions, {config.n_agents} UAVs, budget {config.budget}',
+                           out / f'curves_{scenario}.png')
+        for name in policies:
+            curves = results[(scenario, name)]
+            plot_map_with_paths(curves.truth[0], curves.final_logodds[0], curves.paths[0],
+                                config.lattice_spacing, config.area_size,
+                                f'{scenario} / {name} / seed {seeds[0]}', out / f'map_{scenario}_{name}.png')
     rows = summary_rows(results)
     paired = paired_comparisons(results)
     table = markdown_table(rows)

@@ -8,15 +8,18 @@ missions per scenario.
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.metrics import METRIC_NAMES
-from uav_ipp_sim.team_policies import BASELINE_PLANNERS, TeamPolicy
+from uav_ipp_sim.team_policies import BASELINE_PLANNERS, TeamPolicy, make_team_policy
 
 
 @dataclass
@@ -75,6 +78,66 @@ def run_missions(config: MissionConfig, team_policy: TeamPolicy, seeds: Sequence
         if progress is not None:
             progress(len(chunk))
     return MissionCurves(seeds, metrics, rewards, paths, final_maps, truths)
+
+
+def join_curves(parts: Sequence[MissionCurves]) -> MissionCurves:
+    """The curves of consecutive seed chunks as one MissionCurves, in the chunks' order."""
+    return MissionCurves([seed for part in parts for seed in part.seeds],
+                         {name: np.concatenate([part.metrics[name] for part in parts]) for name in METRIC_NAMES},
+                         np.concatenate([part.rewards for part in parts]),
+                         np.concatenate([part.paths for part in parts]),
+                         [m for part in parts for m in part.final_logodds], [t for part in parts for t in part.truth])
+
+
+PolicyJob = tuple[MissionConfig, str, str]   # (mission, team policy name, policy artifact path or '')
+
+
+def fly_policies(jobs: Mapping[Hashable, PolicyJob], seeds: Sequence[int], n_envs: int = 10, keep_maps: int = 1,
+                 workers: int = 1, progress=None) -> dict[Hashable, MissionCurves]:
+    """Fly every job's team policy (`make_team_policy(name, config, path)`) on `seeds`: curves by job key.
+
+    workers > 1: the missions go to that many processes (one per core; 1 numba thread each) in the chunks of
+    n_envs that `run_missions` flies in process, each chunk in a world of the same size, so the curves are the
+    same (tests/test_evaluation.py) and the baselines' per-UAV Python deciders run on every core too."""
+    seeds = list(seeds)
+    world_envs = min(n_envs, len(seeds))
+    if workers <= 1:
+        return {key: run_missions(config, make_team_policy(name, config, path), seeds, n_envs=n_envs,
+                                  keep_maps=keep_maps, progress=progress) for key, (config, name, path) in jobs.items()}
+    starts = range(0, len(seeds), world_envs)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context('spawn'),
+                             initializer=_one_thread_per_process) as pool:
+        futures = {key: [pool.submit(_fly_chunk, config, name, path, seeds[start:start + world_envs], world_envs,
+                                     max(0, keep_maps - start)) for start in starts]
+                   for key, (config, name, path) in jobs.items()}
+        results = {}
+        for key, parts in futures.items():
+            chunks = []
+            for future in parts:
+                chunks.append(future.result())
+                if progress is not None:
+                    progress(len(chunks[-1].seeds))
+            results[key] = join_curves(chunks)
+    return results
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity), the default worker count."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else (os.cpu_count() or 1)
+
+
+def _one_thread_per_process() -> None:
+    os.environ['OMP_NUM_THREADS'] = '1'   # before torch is first imported here (an actor policy)
+    import numba
+    numba.set_num_threads(1)
+
+
+def _fly_chunk(config: MissionConfig, name: str, path: str, seeds: list[int], world_envs: int,
+               keep_maps: int) -> MissionCurves:
+    """One chunk of `fly_policies` in a worker: a world of the in-process size (a short last chunk padded
+    as `run_missions` pads it)."""
+    return run_missions(config, make_team_policy(name, config, path), seeds, keep_maps=keep_maps,
+                        missions=BatchedMissions(config, n_envs=world_envs))
 
 
 def _record(missions, metrics, paths, rows, envs, t) -> None:

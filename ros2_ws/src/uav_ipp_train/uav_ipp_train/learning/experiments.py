@@ -13,7 +13,7 @@ For every scenario (default: the paper's three, ``strip`` / ``corner`` / ``middl
 3. per scenario one figure with the training curves of the three encoders - team reward, mean Q of the
    taken actions, policy entropy (the paper's Figures 10-15: reward, Q and entropy per scenario);
 4. the evaluation table: each trained policy (its best validation checkpoint) against the baselines
-   random / lawnmower / greedy IG on the same held-out missions (`evaluation.run_missions`), with the mission
+   random / lawnmower / greedy IG on the same held-out missions (`evaluation.fly_policies`), with the mission
    file's reward (paper Eq. 1), as the ``evaluate`` CLI reports it.
 
 Writes ``OUT/experiments.md`` (table + figure list), ``OUT/evaluation.json``, ``OUT/fig_<scenario>.png``;
@@ -41,9 +41,9 @@ from typing import Sequence
 import numpy as np
 
 from uav_ipp_agent.mission import MissionConfig
-from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
+from uav_ipp_sim.team_policies import BASELINE_PLANNERS
 from uav_ipp_sim.world import held_out_seeds
-from uav_ipp_train.learning.evaluation import paired_comparisons, run_missions, summary_rows, t_interval
+from uav_ipp_train.learning.evaluation import fly_policies, paired_comparisons, summary_rows, t_interval
 from uav_ipp_train.learning.training import Trainer, read_checkpoint
 
 ENCODERS = ('none', 'pca', 'ae')
@@ -92,7 +92,10 @@ def train_run(run_dir: Path, config, progress: bool) -> Path:
         trainer = Trainer.resume(run_dir, cycles=extend, progress=progress)
     else:
         trainer = Trainer(config, run_dir, progress=progress)
-    trainer.train()
+    try:
+        trainer.train()
+    finally:
+        trainer.close()
     return run_dir / 'policy.pt'
 
 
@@ -206,17 +209,17 @@ def plot_training_curves(scenario: str, histories: dict[str, list[dict]], path: 
 
 
 def evaluate_policies(base: MissionConfig, scenarios: Sequence[str], policies: dict, n_missions: int,
-                      baselines: Sequence[str] = BASELINE_PLANNERS, n_envs: int = 10) -> tuple[list[dict], list[dict]]:
+                      baselines: Sequence[str] = BASELINE_PLANNERS, n_envs: int = 10,
+                      workers: int = 1) -> tuple[list[dict], list[dict]]:
     """Summary rows and paired comparisons of every trained policy and baseline on the same held-out
-    missions per scenario."""
+    missions per scenario (`workers` processes: the same rows)."""
     seeds = held_out_seeds(n_missions)
-    results = {}
+    jobs = {}
     for scenario in scenarios:
         config = scenario_mission(base, scenario)
         for encoder, path in policies.get(scenario, {}).items():  # flown as the agent nodes fly them
-            results[(scenario, f'coma-{encoder}')] = run_missions(config, make_team_policy('coma', config, str(path)),
-                                                                  seeds, n_envs=n_envs, keep_maps=0)
+            jobs[(scenario, f'coma-{encoder}')] = (config, 'coma', str(path))
         for name in baselines:
-            results[(scenario, name)] = run_missions(config, make_team_policy(name, config), seeds, n_envs=n_envs,
-                                                     keep_maps=0)
+            jobs[(scenario, name)] = (config, name, '')
+    results = fly_policies(jobs, seeds, n_envs=n_envs, keep_maps=0, workers=workers)
     return summary_rows(results), paired_comparisons(results, baselines)

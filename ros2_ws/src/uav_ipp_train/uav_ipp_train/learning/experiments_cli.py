@@ -10,7 +10,7 @@ from pathlib import Path
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
-from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table
+from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table, usable_cores
 from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
     ENCODERS,
@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
                              'cluster (learning/experiment_grid.py); finished cells are reused either way')
     parser.add_argument('--eval-every', type=int, help="cycles between a run's validations (default: the preset's)")
     parser.add_argument('--threads', type=int, default=2)
+    parser.add_argument('--eval-workers', type=int, default=usable_cores(),
+                        help='processes flying the held-out evaluation (default: usable cores, %(default)s); the same '
+                             'table for any count')
     parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
     parser.add_argument('--egocentric-actor', action='store_true',
                         help="keep the actor's egocentric map view for 'none' (default: off for a like-for-like study)")
@@ -132,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         reused = previous_evaluation(out / 'evaluation.json', policies, args.eval_missions) \
             if args.reuse_evaluation else None
-        rows, paired = reused or evaluate_policies(base, args.scenarios, policies, args.eval_missions)
+        rows, paired = reused or evaluate_policies(base, args.scenarios, policies, args.eval_missions,
+                                                 workers=args.eval_workers)
         by_policy = {(row['scenario'], row['policy']): row for row in rows}
         for cell in cells:
             row = by_policy[(cell.scenario, f'coma-{label(cell)}')]
