@@ -1,6 +1,6 @@
 """Batched missions stepped by worker processes, one per core: what `BatchedMissions` does, on every core.
 
-numba's threads share one step's kernels between the cores (`bench_env`: ~1.5x on 2), but the noise draws,
+numba's threads share one step's kernels between the cores (`bench_env`: 1.37x on 2 at E = 64), but the noise draws,
 the increment tables, the masks and the Python between kernels stay on one. A worker process per core runs
 every part of a step for its own missions at once. `MissionWorkers` starts W processes; each holds a slice
 of every world it serves (contiguous missions, one `BatchedMissions` per slice, 1 numba thread), and
@@ -63,13 +63,19 @@ def _buffer_bytes(config: MissionConfig, n_envs: int) -> int:
     return sum(int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in shapes)
 
 
+def one_thread_per_process() -> None:
+    """A mission worker's threads: 1 numba thread (the other cores run the other workers) and 1 OpenMP thread
+    for a torch imported after this (an actor policy flown in a worker)."""
+    import numba
+    os.environ['OMP_NUM_THREADS'] = '1'
+    numba.set_num_threads(1)
+
+
 def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, str]]) -> None:
     """Worker loop: hold one BatchedMissions per world slice (config, world's missions, first, count, buffer) and
     answer (world, method, args); observations go into the world's buffer, the rest back through the pipe."""
-    import numba
-
     from .batched_world import BatchedMissions
-    numba.set_num_threads(1)   # the other cores run the other workers
+    one_thread_per_process()
     missions, outputs = [], []
     for config, n_world, first, n, path in worlds:
         missions.append(BatchedMissions(config, n) if n else None)

@@ -19,6 +19,7 @@ import numpy as np
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.metrics import METRIC_NAMES
+from uav_ipp_sim.mission_workers import one_thread_per_process
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS, TeamPolicy, make_team_policy
 
 
@@ -106,7 +107,7 @@ def fly_policies(jobs: Mapping[Hashable, PolicyJob], seeds: Sequence[int], n_env
                                   keep_maps=keep_maps, progress=progress) for key, (config, name, path) in jobs.items()}
     starts = range(0, len(seeds), world_envs)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context('spawn'),
-                             initializer=_one_thread_per_process) as pool:
+                             initializer=one_thread_per_process) as pool:
         futures = {key: [pool.submit(_fly_chunk, config, name, path, seeds[start:start + world_envs], world_envs,
                                      max(0, keep_maps - start)) for start in starts]
                    for key, (config, name, path) in jobs.items()}
@@ -124,12 +125,6 @@ def fly_policies(jobs: Mapping[Hashable, PolicyJob], seeds: Sequence[int], n_env
 def usable_cores() -> int:
     """CPU cores this process may run on (its affinity), the default worker count."""
     return len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else (os.cpu_count() or 1)
-
-
-def _one_thread_per_process() -> None:
-    os.environ['OMP_NUM_THREADS'] = '1'   # before torch is first imported here (an actor policy)
-    import numba
-    numba.set_num_threads(1)
 
 
 def _fly_chunk(config: MissionConfig, name: str, path: str, seeds: list[int], world_envs: int,
