@@ -99,13 +99,14 @@ def fly_policies(jobs: Mapping[Hashable, PolicyJob], seeds: Sequence[int], n_env
 
     workers > 1: the missions go to that many processes (one per core; 1 numba thread each) in the chunks of
     n_envs that `run_missions` flies in process, each chunk in a world of the same size, so the curves are the
-    same (tests/test_evaluation.py) and the baselines' per-UAV Python deciders run on every core too."""
+    same (uav_ipp_train/test/test_evaluation.py) and the baselines' per-UAV Python deciders run on every core too."""
     seeds = list(seeds)
     world_envs = min(n_envs, len(seeds))
+    starts = range(0, len(seeds), world_envs)
+    workers = min(workers, len(jobs) * len(starts))   # no process without a chunk to fly
     if workers <= 1:
         return {key: run_missions(config, make_team_policy(name, config, path), seeds, n_envs=n_envs,
                                   keep_maps=keep_maps, progress=progress) for key, (config, name, path) in jobs.items()}
-    starts = range(0, len(seeds), world_envs)
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context('spawn'),
                              initializer=one_thread_per_process) as pool:
         futures = {key: [pool.submit(_fly_chunk, config, name, path, seeds[start:start + world_envs], world_envs,
