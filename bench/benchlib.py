@@ -22,7 +22,8 @@ def machine_info() -> dict:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             pass
-    return {'cpu_count': os.cpu_count(), 'cpu_affinity': len(os.sched_getaffinity(0)),
+    from uav_ipp_agent.provenance import cpu_description
+    return {'cpu_count': os.cpu_count(), 'cpu_affinity': len(os.sched_getaffinity(0)), 'cpu': cpu_description(),
             'platform': platform.platform(), 'python': platform.python_version(), 'libraries': versions}
 
 

@@ -133,6 +133,7 @@ def test_save_load_roundtrip(kind, tmp_path):
     metadata, _ = read_artifact(path)
     assert metadata['kind'] == kind and metadata['output_shape'] == list(EXPECTED_OUTPUT[kind])
     assert metadata['fit']['data_sha256'] == 'abc' and 'numpy' in metadata['library_versions']
+    assert metadata['library_versions']['cpu']   # the machine too: kernels are chosen per CPU
     assert not [p for p in tmp_path.iterdir() if p.name.endswith('.tmp')]
 
 

@@ -68,6 +68,7 @@ from . import actor_inference
 from .atomic_files import atomic_write
 from .belief import area_matrix
 from .features import MAP_CHANNELS
+from .provenance import cpu_description
 
 ARTIFACT_FORMAT_VERSION = 1
 PLANNING_GRID_SIZE = 11
@@ -86,8 +87,9 @@ class EncoderArtifactError(ValueError):
 # Small helpers shared with the training side (atomic writes, versions, resampling)
 # --------------------------------------------------------------------------------------------------------------
 def library_versions() -> dict[str, str]:
-    """Versions of the libraries an artifact's numbers depend on."""
-    versions = {'python': platform.python_version(), 'numpy': np.__version__, 'torch': torch.__version__}
+    """Versions of the libraries an artifact's numbers depend on, and the CPU (`cpu_description`)."""
+    versions = {'python': platform.python_version(), 'numpy': np.__version__, 'torch': torch.__version__,
+                'cpu': cpu_description()}
     try:
         import sklearn  # only present on the training side
 
