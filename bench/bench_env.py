@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import sys
 import time
 from pathlib import Path
@@ -132,7 +133,7 @@ def run_episode(missions, timer: PartTimer | None, seeds: np.ndarray, rng) -> di
         timer.enabled = False
         parts = dict(timer.seconds)
     parts['features'] = features
-    parts['other'] = steps_seconds - sum(v for v in parts.values() if v == v)
+    parts['other'] = steps_seconds - sum(v for v in parts.values() if not math.isnan(v))
     return {'steps_s': steps_seconds, 'reset_s': reset_seconds, 'cpu_s': cpu_seconds, 'policy_s': policy,
             'parts_s': parts}
 
@@ -233,7 +234,7 @@ def main(argv=None) -> int:
             's' if r['numba_threads'] > 1 else '')
 
     def us(value) -> str:
-        return '-' if value != value else f'{value:.0f}'
+        return '-' if math.isnan(value) else f'{value:.0f}'
 
     results = []
     for n_envs in args.envs:

@@ -109,8 +109,8 @@ class MissionWorkers:
         if not worlds or any(n < 1 for _, n in worlds):
             raise ValueError('MissionWorkers needs at least one world of at least one mission')
         self.workers = workers
-        # slices[w][i] = the missions of world i that worker w holds (may be empty for small worlds)
-        self.slices = [[part for part in np.array_split(np.arange(n), workers)] for _, n in worlds]
+        # slices[i][w] = the missions of world i that worker w holds (empty for a world smaller than the pool)
+        self.slices = [np.array_split(np.arange(n), workers) for _, n in worlds]
         shm = '/dev/shm' if os.path.isdir('/dev/shm') else None
         paths = []
         for config, n in worlds:
