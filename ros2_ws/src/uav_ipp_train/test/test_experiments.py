@@ -45,6 +45,7 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
     assert experiments.main(common + ['--eval-missions', '3', '--reuse-evaluation']) == 0
     assert flown                                           # other mission count: flown again
     assert {r['missions'] for r in json.loads((out / 'evaluation.json').read_text())['rows']} == {3}
+    assert json.loads((out / 'evaluation.json').read_text())['evaluation_keys']['strip']['missions'] == 3
 
     # a larger --cycles extends the finished runs, which keep their own exploration schedule
     history = (out / 'runs' / 'strip_pca_s0' / 'history.csv').read_text().splitlines()
@@ -58,6 +59,37 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
         rows = (run / 'history.csv').read_text().splitlines()
         assert len(rows) == 1 + 3
     assert rows[:3] == history[:3]                         # the first cycles are kept, not retrained
+
+
+def test_reused_evaluation_is_per_scenario_and_keyed_by_the_policy_bytes(tmp_path):
+    from uav_ipp_agent.mission import load_mission
+    base = load_mission()
+    policies = {}
+    for scenario in ('strip', 'corner'):
+        run = tmp_path / scenario
+        run.mkdir()
+        (run / 'policy.pt').write_bytes(b'weights of ' + scenario.encode())
+        (run / 'policy.encoder.npz').write_bytes(b'encoder of ' + scenario.encode())
+        policies[scenario] = {'pca': run / 'policy.pt'}
+    keys = experiments.evaluation_keys(base, ['strip', 'corner'], policies, 4)
+    assert keys['strip']['mission_sha256'] != keys['corner']['mission_sha256']
+    assert len(keys['strip']['policies']['pca']) == 2            # the policy and its encoder
+    report = tmp_path / 'evaluation.json'
+    rows = [{'scenario': s, 'policy': p} for s in ('strip', 'corner') for p in ('coma-pca', 'greedy')]
+    paired = [{'scenario': s, 'policy': 'coma-pca', 'baseline': 'greedy'} for s in ('strip', 'corner')]
+    report.write_text(json.dumps({'rows': rows, 'paired': paired, 'evaluation_keys': keys}))
+
+    assert experiments.previous_evaluation(report, keys) == (rows, paired)
+    (tmp_path / 'corner' / 'policy.encoder.npz').write_bytes(b'refitted')   # corner's run changed
+    changed = experiments.evaluation_keys(base, ['strip', 'corner'], policies, 4)
+    kept, kept_paired = experiments.previous_evaluation(report, changed)
+    assert {r['scenario'] for r in kept} == {'strip'} and {r['scenario'] for r in kept_paired} == {'strip'}
+    assert experiments.previous_evaluation(report, experiments.evaluation_keys(
+        base, ['strip', 'corner'], policies, 5)) == ([], [])     # other mission count: nothing reused
+    report.write_text(json.dumps({'rows': rows, 'paired': paired}))   # an old report without keys
+    assert experiments.previous_evaluation(report, keys) == ([], [])
+    report.write_text('{not json')
+    assert experiments.previous_evaluation(report, keys) == ([], [])
 
 
 def test_experiments_refuse_bad_input(tmp_path, capsys):

@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 from pathlib import Path
 
+from uav_ipp_agent.actor import file_sha256
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
@@ -65,23 +67,38 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--no-evaluation', action='store_true',
                         help='train and plot only (e.g. one process per scenario; a final run without it evaluates)')
     parser.add_argument('--reuse-evaluation', action='store_true',
-                        help='take the held-out results from OUT/evaluation.json when it evaluated the same policy '
-                             'files on as many missions (redraw the report without flying them again)')
+                        help='take a scenario\'s held-out results from OUT/evaluation.json when it flew the same '
+                             'policy files (by SHA-256) on the same missions; fly only the other scenarios (redraw '
+                             'the report, or add a scenario, without flying the rest again)')
     parser.add_argument('--no-progress', action='store_true')
     return parser
 
 
-def previous_evaluation(path: Path, policies: dict, n_missions: int) -> tuple[list[dict], list[dict]] | None:
-    """(rows, paired) of an earlier report that flew exactly these policy files on ``n_missions`` missions per
-    scenario and policy; None when there is none or it differs (the caller then evaluates)."""
+def evaluation_keys(base, scenarios, policies: dict, n_missions: int) -> dict[str, dict]:
+    """What each scenario's held-out results depend on: its mission, the mission count and the bytes of every
+    policy flown (a policy file with its encoder beside it), so an extended run is never taken for its old self."""
+    keys = {}
+    for scenario in scenarios:
+        mission = json.dumps(scenario_mission(base, scenario).to_dict(), sort_keys=True).encode()
+        files = {}
+        for name, path in sorted(policies.get(scenario, {}).items()):
+            encoder = Path(path).with_suffix('.encoder.npz')
+            files[name] = [file_sha256(path)] + ([file_sha256(encoder)] if encoder.is_file() else [])
+        keys[scenario] = {'missions': n_missions, 'mission_sha256': hashlib.sha256(mission).hexdigest(),
+                          'policies': files}
+    return keys
+
+
+def previous_evaluation(path: Path, keys: dict[str, dict]) -> tuple[list[dict], list[dict]]:
+    """(rows, paired) of the scenarios an earlier report flew under the same keys (`evaluation_keys`); empty
+    lists when there is none, it is unreadable or it predates the keys."""
     try:
         previous = json.loads(path.read_text())
-        same = previous['policies'] == {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}
-        if same and previous['rows'] and all(row['missions'] == n_missions for row in previous['rows']):
-            return previous['rows'], previous['paired']
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    return None
+        same = {s for s, key in previous.get('evaluation_keys', {}).items() if keys.get(s) == key}
+        return ([row for row in previous['rows'] if row['scenario'] in same],
+                [row for row in previous['paired'] if row['scenario'] in same])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return [], []
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,10 +150,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
                   f'under {out} (no evaluation)')
             return 0
-        reused = previous_evaluation(out / 'evaluation.json', policies, args.eval_missions) \
-            if args.reuse_evaluation else None
-        rows, paired = reused or evaluate_policies(base, args.scenarios, policies, args.eval_missions,
-                                                 workers=args.eval_workers)
+        keys = evaluation_keys(base, args.scenarios, policies, args.eval_missions)
+        rows, paired = previous_evaluation(out / 'evaluation.json', keys) if args.reuse_evaluation else ([], [])
+        reused = {row['scenario'] for row in rows}
+        missing = [s for s in args.scenarios if s not in reused]
+        if reused:
+            print(f'experiments: held-out results of {sorted(reused)} reused from {out}/evaluation.json')
+        if missing:
+            fresh_rows, fresh_paired = evaluate_policies(base, missing, policies, args.eval_missions,
+                                                         workers=args.eval_workers)
+            order = {s: i for i, s in enumerate(args.scenarios)}   # the report lists scenarios as asked
+            rows = sorted(rows + fresh_rows, key=lambda row: order[row['scenario']])
+            paired = sorted(paired + fresh_paired, key=lambda row: order[row['scenario']])
         by_policy = {(row['scenario'], row['policy']): row for row in rows}
         for cell in cells:
             row = by_policy[(cell.scenario, f'coma-{label(cell)}')]
@@ -167,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired, 'across_seeds': seed_rows,
                    'against_none': differences,
                    'runs': {f'{s}/{e}/seed{seed}': v for (s, e), d in samples.items() for seed, v in d.items()},
-                   'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()}}, f, indent=2)
+                   'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()},
+                   'evaluation_keys': keys}, f, indent=2)
     print(table)
     print(f'experiments: wrote {out}/experiments.md, evaluation.json and {len(figures)} figures')
     return 0
