@@ -46,7 +46,8 @@ def test_worker_processes_step_the_same_missions_bit_for_bit(configs):
     strip, corner = configs
     seeds = [11, 12, 13, 14, 15]
     before = set(leftover_buffers())
-    with MissionWorkers([(strip, 5), (corner, 1)], workers=2) as pool:
+    # world 0's encoder inputs of size 32 come through the shared buffer, world 1's through the pipes
+    with MissionWorkers([(strip, 5, 32), (corner, 1)], workers=2) as pool:
         assert set(leftover_buffers()) == before   # the buffers' names are gone once the workers mapped them
         for config, world, world_seeds in ((strip, pool.world(0), seeds), (corner, pool.world(1), [21])):
             expected = fly_and_record(BatchedMissions(config, len(world_seeds)), world_seeds, config.budget)
@@ -56,10 +57,14 @@ def test_worker_processes_step_the_same_missions_bit_for_bit(configs):
                 for step, (a, b) in enumerate(zip(expected[name], got[name])):
                     assert a.dtype == b.dtype and np.array_equal(a, b), f'{name} differs at step {step}'
         # observations are copies: the next step does not change what a caller holds
-        held = pool.world(0).actor_observations()
-        copy = held.copy()
+        held, inputs = pool.world(0).actor_observations(), pool.world(0).encoder_inputs(32)
+        copy, inputs_copy = held.copy(), inputs.copy()
         pool.world(0).reset(seeds)
-        assert np.array_equal(held, copy)
+        assert np.array_equal(held, copy) and np.array_equal(inputs, inputs_copy)
+        # a size other than the buffer's still answers, through the pipes
+        reference = BatchedMissions(strip, 5)
+        reference.reset(seeds)
+        assert np.array_equal(pool.world(0).encoder_inputs(16), reference.encoder_inputs(16))
 
 
 def test_a_failing_call_is_a_worker_error_and_the_pool_goes_on(configs):
@@ -99,3 +104,5 @@ def test_bad_worker_counts_are_rejected(configs):
         MissionWorkers([(strip, 2)], workers=0)
     with pytest.raises(ValueError, match='at least one mission'):
         MissionWorkers([(strip, 0)], workers=2)
+    with pytest.raises(ValueError, match='encoder input size'):
+        MissionWorkers([(strip, 2, -1)], workers=2)

@@ -7,10 +7,10 @@ of every world it serves (contiguous missions, one `BatchedMissions` per slice, 
 `MissionWorkers.world(i)` is world i's stepping and observation surface: `reset`, `step`, `action_masks`,
 `actor_observations`, `critic_state`, `encoder_inputs`, `interest_entropy`, `interest_totals`. Every call goes
 to the workers holding a slice of that world at once and their answers are joined in mission order. The
-observations of every step (actor planes, critic state, masks: ~1.6 MB at 64 missions) are written by the
-workers into a memory-mapped buffer per world instead of being pickled through the pipes (~2 ms per MB here);
-the buffers' files are unlinked once every worker has mapped them, so nothing is left behind however the
-processes end.
+observations of every step (actor planes, critic state, masks: ~1.6 MB at 64 missions; and the ADR encoder's
+inputs at the size a world is built for: ~2 MB more at 30 missions) are written by the workers into a
+memory-mapped buffer per world instead of being pickled through the pipes (~2 ms per MB here); the buffers'
+files are unlinked once every worker has mapped them, so nothing is left behind however the processes end.
 
 A mission's results do not depend on the batch it flies in, the slot or the thread count, so a world
 stepped by any number of workers gives the same arrays as one `BatchedMissions` of all its missions, bit
@@ -29,7 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
-from uav_ipp_agent.features import ACTOR_PLANES, CRITIC_PLANES, PlanningGrid
+from uav_ipp_agent.features import ACTOR_PLANES, CRITIC_PLANES, MAP_CHANNELS, PlanningGrid
 from uav_ipp_agent.lattice import N_ACTIONS
 from uav_ipp_agent.mission import MissionConfig
 
@@ -40,26 +40,32 @@ class WorkerError(RuntimeError):
     """A mission worker process died or raised."""
 
 
-def output_shapes(config: MissionConfig, n_envs: int) -> dict[str, tuple[tuple[int, ...], type]]:
-    """Shape and dtype of the per-step observations a world's buffer holds, by method name."""
+def output_shapes(config: MissionConfig, n_envs: int,
+                  encoder_size: int = 0) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Shape and dtype of the per-step observations a world's buffer holds, by method name (with the encoder
+    inputs `BatchedMissions.encoder_inputs(encoder_size)` when encoder_size > 0)."""
     grid = PlanningGrid(config).shape
     n = config.n_agents
-    return {'actor_observations': ((n_envs, n, len(ACTOR_PLANES), *grid), np.float32),
-            'critic_state': ((n_envs, len(CRITIC_PLANES), *grid), np.float32),
-            'action_masks': ((n_envs, n, N_ACTIONS), np.bool_)}
+    shapes = {'actor_observations': ((n_envs, n, len(ACTOR_PLANES), *grid), np.float32),
+              'critic_state': ((n_envs, len(CRITIC_PLANES), *grid), np.float32),
+              'action_masks': ((n_envs, n, N_ACTIONS), np.bool_)}
+    if encoder_size:
+        shapes['encoder_inputs'] = ((n_envs, n, len(MAP_CHANNELS), encoder_size, encoder_size), np.float32)
+    return shapes
 
 
-def _map_outputs(path: str, config: MissionConfig, n_envs: int, mode: str) -> dict[str, np.ndarray]:
+def _map_outputs(path: str, config: MissionConfig, n_envs: int, encoder_size: int,
+                 mode: str) -> dict[str, np.ndarray]:
     """Views, by method, into one world's observation buffer file (laid out in output_shapes' order)."""
     views, offset = {}, 0
-    for method, (shape, dtype) in output_shapes(config, n_envs).items():
+    for method, (shape, dtype) in output_shapes(config, n_envs, encoder_size).items():
         views[method] = np.memmap(path, dtype=dtype, mode=mode, offset=offset, shape=shape)
         offset += int(np.prod(shape)) * np.dtype(dtype).itemsize
     return views
 
 
-def _buffer_bytes(config: MissionConfig, n_envs: int) -> int:
-    shapes = output_shapes(config, n_envs).values()
+def _buffer_bytes(config: MissionConfig, n_envs: int, encoder_size: int) -> int:
+    shapes = output_shapes(config, n_envs, encoder_size).values()
     return sum(int(np.prod(shape)) * np.dtype(dtype).itemsize for shape, dtype in shapes)
 
 
@@ -71,15 +77,16 @@ def one_thread_per_process() -> None:
     numba.set_num_threads(1)
 
 
-def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, str]]) -> None:
-    """Worker loop: hold one BatchedMissions per world slice (config, world's missions, first, count, buffer) and
-    answer (world, method, args); observations go into the world's buffer, the rest back through the pipe."""
+def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, int, str]]) -> None:
+    """Worker loop: hold one BatchedMissions per world slice (config, world's missions, encoder size, first,
+    count, buffer) and answer (world, method, args); observations of the buffer's shapes go into the world's
+    buffer (answered None), the rest back through the pipe."""
     from .batched_world import BatchedMissions
     one_thread_per_process()
     missions, outputs = [], []
-    for config, n_world, first, n, path in worlds:
+    for config, n_world, encoder_size, first, n, path in worlds:
         missions.append(BatchedMissions(config, n) if n else None)
-        views = _map_outputs(path, config, n_world, 'r+') if n else {}
+        views = _map_outputs(path, config, n_world, encoder_size, 'r+') if n else {}
         outputs.append({method: view[first:first + n] for method, view in views.items()})
     conn.send(('ready', None))
     while True:
@@ -92,8 +99,9 @@ def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, str]]) -> 
         world, method, args = request
         try:
             result = getattr(missions[world], method)(*args)
-            if method in outputs[world]:
-                outputs[world][method][...] = result
+            view = outputs[world].get(method)
+            if view is not None and view.shape == result.shape:   # encoder inputs of another size: the pipe
+                view[...] = result
                 result = None
             conn.send(('ok', result))
         except Exception:   # noqa: BLE001 - sent back and raised there as a WorkerError
@@ -101,32 +109,37 @@ def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, str]]) -> 
 
 
 class MissionWorkers:
-    """W worker processes holding, for each world (config, n_envs), a contiguous slice of its missions."""
+    """W worker processes holding, for each world (config, n_envs[, encoder_size]), a contiguous slice of its
+    missions. A world's encoder_size (default 0: none) is the ADR input size whose `encoder_inputs` come back
+    through the shared buffer; other sizes are served too, through the pipes."""
 
-    def __init__(self, worlds: Sequence[tuple[MissionConfig, int]], workers: int, start_timeout: float = 120.0):
+    def __init__(self, worlds: Sequence[tuple], workers: int, start_timeout: float = 120.0):
         if workers < 1:
             raise ValueError(f'workers must be >= 1, got {workers}')
-        if not worlds or any(n < 1 for _, n in worlds):
+        worlds = [(world[0], int(world[1]), int(world[2]) if len(world) > 2 else 0) for world in worlds]
+        if not worlds or any(n < 1 for _, n, _ in worlds):
             raise ValueError('MissionWorkers needs at least one world of at least one mission')
+        if any(size < 0 for _, _, size in worlds):
+            raise ValueError('an encoder input size must be >= 0')
         self.workers = workers
         # slices[i][w] = the missions of world i that worker w holds (empty for a world smaller than the pool)
-        self.slices = [np.array_split(np.arange(n), workers) for _, n in worlds]
+        self.slices = [np.array_split(np.arange(n), workers) for _, n, _ in worlds]
         shm = '/dev/shm' if os.path.isdir('/dev/shm') else None
         paths = []
-        for config, n in worlds:
+        for config, n, size in worlds:
             fd, path = tempfile.mkstemp(prefix='uav-ipp-missions-', dir=shm)
-            os.ftruncate(fd, _buffer_bytes(config, n))
+            os.ftruncate(fd, _buffer_bytes(config, n, size))
             os.close(fd)
             paths.append(path)
-        self._worlds = [WorkerWorld(self, i, config, n, _map_outputs(paths[i], config, n, 'r'))
-                        for i, (config, n) in enumerate(worlds)]
+        self._worlds = [WorkerWorld(self, i, config, n, _map_outputs(paths[i], config, n, size, 'r'))
+                        for i, (config, n, size) in enumerate(worlds)]
         context = multiprocessing.get_context('spawn')
         self._conns, self._processes = [], []
         self._finalizer = weakref.finalize(self, _shutdown, self._conns, self._processes, paths)
         for w in range(workers):
             parent, child = context.Pipe()
-            held = [(config, n, int(self.slices[i][w][0]) if len(self.slices[i][w]) else 0, len(self.slices[i][w]),
-                     paths[i]) for i, (config, n) in enumerate(worlds)]
+            held = [(config, n, size, int(self.slices[i][w][0]) if len(self.slices[i][w]) else 0,
+                     len(self.slices[i][w]), paths[i]) for i, (config, n, size) in enumerate(worlds)]
             process = context.Process(target=_serve, name=f'uav-ipp-missions-{w}', daemon=True, args=(child, held))
             process.start()
             child.close()
@@ -245,7 +258,7 @@ class WorkerWorld:
     def _joined(self, method: str, *args) -> np.ndarray:
         parts = self._parts()
         answers = self._pool.call(self._index, method, [args] * len(parts))
-        if method in self._outputs:   # written into the buffer; a copy, as BatchedMissions returns new arrays
+        if answers[0] is None:   # written into the buffer; a copy, as BatchedMissions returns new arrays
             return np.array(self._outputs[method])
         return np.concatenate(answers)
 

@@ -63,6 +63,28 @@ def test_pca_policy_trains_exports_and_flies_with_its_encoder(tmp_path):
         ActorPolicy.load(policy_path)
 
 
+def test_pca_collection_in_worker_processes_trains_the_same_run(tmp_path):
+    """workers=2 with a pca policy: the encoder inputs come through the workers' shared buffer (32 x 32, the
+    encoder's size), and the run is the in-process one, bit for bit."""
+    import torch
+    config = TINY.replace(encoder='pca', encoder_path=str(pca_artifact(tmp_path / 'pca.npz')), n_envs=3,
+                          episodes_per_cycle=3)
+    in_process = Trainer(config, tmp_path / 'in_process', tensorboard=False)
+    in_process.train()
+    workers = Trainer(config.replace(workers=2), tmp_path / 'workers', tensorboard=False)
+    try:
+        assert 'encoder_inputs' in workers.groups[0][1]._outputs   # the buffer holds them: no pickling per step
+        workers.train()
+    finally:
+        workers.close()
+    for name, tensor in in_process.learner.state_dict()['actor'].items():
+        assert torch.equal(tensor, workers.learner.actor.state_dict()[name]), name
+    def timeless(history):   # the timings (*_s) differ from run to run
+        return [{k: v for k, v in row.items() if not k.endswith('_s')} for row in history]
+    assert timeless(in_process.history) == timeless(workers.history)
+    assert in_process.evaluations == workers.evaluations
+
+
 def test_vector_encoder_joins_the_head_and_shapes_are_checked(tmp_path):
     ae = AutoEncoderMapEncoder('ae', MAP_SHAPE, ConvAutoEncoder(4))
     spec = ActorInputSpec.for_encoder(ae)

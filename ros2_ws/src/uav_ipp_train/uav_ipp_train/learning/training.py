@@ -78,7 +78,7 @@ from uav_ipp_agent.actor import (
 )
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.encoders import library_versions, load_encoder
-from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS
+from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS, PlanningGrid
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.mission_workers import MissionWorkers
@@ -268,18 +268,9 @@ class Trainer:
 
         self.base_mission = mission if mission is not None else load_mission(config.mission_path or None)
         self.missions = mission_configs(config, self.base_mission)
-        shares = np.array_split(np.arange(config.n_envs), len(config.scenarios))
-        self.mission_workers = None
-        if config.workers > 1:   # every scenario's missions split over the worker processes (mission_workers.py)
-            self.mission_workers = MissionWorkers([(self.missions[name], len(share))
-                                                   for name, share in zip(config.scenarios, shares)], config.workers)
-            self.groups = [(name, self.mission_workers.world(i)) for i, name in enumerate(config.scenarios)]
-        else:
-            self.groups = [(name, BatchedMissions(self.missions[name], len(share)))
-                           for name, share in zip(config.scenarios, shares)]
         self.n_agents = self.base_mission.n_agents
         self.budget = self.base_mission.budget
-        grid_shape = self.groups[0][1].grid.shape
+        grid_shape = PlanningGrid(self.missions[config.scenarios[0]]).shape
 
         self.encoder_path, self.encoder_sha256, encoder = None, None, None
         self.encoder_choice = None
@@ -308,6 +299,17 @@ class Trainer:
             critic = CriticNetwork(self.n_agents, actor.spec.n_actions, grid_shape, config.critic)
             self.learner = ComaLearner(actor, critic, config.coma)
         self.policy = ActorPolicy(actor, encoder)
+
+        shares = np.array_split(np.arange(config.n_envs), len(config.scenarios))
+        self.mission_workers = None
+        if config.workers > 1:   # every scenario's missions split over the worker processes (mission_workers.py)
+            size = self.policy.encoder_input_size if self.policy.uses_map_channels else 0   # via the shared buffer
+            self.mission_workers = MissionWorkers([(self.missions[name], len(share), size)
+                                                   for name, share in zip(config.scenarios, shares)], config.workers)
+            self.groups = [(name, self.mission_workers.world(i)) for i, name in enumerate(config.scenarios)]
+        else:
+            self.groups = [(name, BatchedMissions(self.missions[name], len(share)))
+                           for name, share in zip(config.scenarios, shares)]
 
         self.cycle = 0
         self.episodes = 0
