@@ -141,3 +141,26 @@ def test_the_serial_and_parallel_builds_of_a_kernel_never_share_a_cache_entry():
     for serial, parallel in pairs:
         assert not serial.targetoptions.get('parallel') and parallel.targetoptions.get('parallel')
         assert serial.py_func.__code__ is parallel.py_func.__code__        # one body: the same results
+
+
+def test_planes_without_lookahead_decide_as_the_full_planes_for_an_actor_that_does_not_read_them(config):
+    from uav_ipp_agent.actor import ActorInputSpec, ActorNetwork, ActorPolicy
+    from uav_ipp_agent.features import LOOKAHEAD_PLANES
+    from uav_ipp_sim.team_policies import ActorTeamPolicy
+    missions = BatchedMissions(config, 3)
+    missions.reset([5, 6, 7])
+    rng = np.random.default_rng(2)
+    policy = ActorPolicy(ActorNetwork(ActorInputSpec.for_encoder(None, missions.grid.shape)), None)
+    for _ in range(3):
+        masks = missions.action_masks()
+        missions.step(np.argmax(rng.random(masks.shape) * masks, axis=-1))
+        full, lean = missions.actor_observations(), missions.actor_observations(lookahead=False)
+        assert full[:, :, LOOKAHEAD_PLANES].any() and not lean[:, :, LOOKAHEAD_PLANES].any()
+        np.testing.assert_array_equal(np.delete(full, np.r_[LOOKAHEAD_PLANES], axis=2),
+                                      np.delete(lean, np.r_[LOOKAHEAD_PLANES], axis=2))
+        flat_masks = missions.action_masks().reshape(-1, masks.shape[-1])
+        expected = policy.probabilities(full.reshape(-1, *full.shape[2:]), flat_masks)
+        team = ActorTeamPolicy(policy)   # decides from the lean planes: the same probabilities, bit for bit
+        actions = team(missions)
+        np.testing.assert_array_equal(team.last_probabilities.reshape(expected.shape), expected)
+        np.testing.assert_array_equal(actions.ravel(), np.argmax(expected, axis=-1))

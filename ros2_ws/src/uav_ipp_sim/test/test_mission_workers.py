@@ -35,6 +35,7 @@ def fly_and_record(world, seeds, steps: int) -> dict[str, list[np.ndarray]]:
         for name in OBSERVATIONS:
             keep(name, getattr(world, name)())
         keep('encoder_inputs', world.encoder_inputs(32))
+        keep('actor_observations_without_lookahead', world.actor_observations(lookahead=False))
         masks = world.action_masks()
         result = world.step(np.argmax(rng.random(masks.shape) * masks, axis=-1))
         for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction'):

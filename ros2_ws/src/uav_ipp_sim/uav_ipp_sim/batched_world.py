@@ -282,14 +282,21 @@ class BatchedMissions:
         """(E, N, 6) bool: in bounds and not onto a teammate heard this step."""
         return team_action_masks(self.lattice, self.nodes, known=self.links)
 
-    def actor_observations(self) -> np.ndarray:
-        """(E, N, 13, Bh, Bw) float32 actor planes (features.ACTOR_PLANES)."""
+    def actor_observations(self, lookahead: bool = True) -> np.ndarray:
+        """(E, N, 13, Bh, Bw) float32 actor planes (features.ACTOR_PLANES).
+
+        lookahead=False leaves the 6 lookahead planes zero instead of computing them: an actor that does not
+        read them (`ActorInputSpec.lookahead` off, the paper's) decides the same, and the footprint sums of
+        the gains are most of the planes' cost (bench_env)."""
         e, n = self.n_envs, self.n_agents
         team_nodes = np.repeat(self.nodes, n, axis=0)                 # (E N, N, 3)
         team_bounds = np.repeat(self.bounds, n, axis=0)
         pooled = self.stack.pooled_mean()[self.agent_maps.ravel()]
-        lookahead = self.lookahead.normalized(self.stack.logodds, self.agent_maps.ravel(), self.nodes.reshape(-1, 3),
-                                              self.action_masks().reshape(e * n, -1))
+        if lookahead:
+            lookahead = self.lookahead.normalized(self.stack.logodds, self.agent_maps.ravel(),
+                                                  self.nodes.reshape(-1, 3), self.action_masks().reshape(e * n, -1))
+        else:
+            lookahead = np.zeros((e * n, N_ACTIONS), np.float32)
         planes = actor_planes(self.grid, np.tile(np.arange(n), e), n, self.remaining.ravel(), self.budget,
                               self.nodes.reshape(-1, 3), team_nodes, self.links.reshape(e * n, n), pooled,
                               self.bounds.reshape(-1, 4), team_bounds, lookahead)

@@ -265,8 +265,8 @@ class WorkerWorld:
     def action_masks(self) -> np.ndarray:
         return self._joined('action_masks')
 
-    def actor_observations(self) -> np.ndarray:
-        return self._joined('actor_observations')
+    def actor_observations(self, lookahead: bool = True) -> np.ndarray:
+        return self._joined('actor_observations', lookahead)
 
     def critic_state(self) -> np.ndarray:
         return self._joined('critic_state')

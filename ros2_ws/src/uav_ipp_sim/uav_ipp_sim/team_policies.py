@@ -42,12 +42,15 @@ def encoded_map_features(missions: BatchedMissions, policy: ActorPolicy, chunk: 
     return out.reshape(e, n, *out.shape[1:])
 
 
-def observe(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16):
+def observe(missions: BatchedMissions, policy: ActorPolicy, chunk: int = 16, all_planes: bool = True):
     """What the actors see now: planes (E, N, 13, Bh, Bw), masks (E, N, A), encoder features or None.
 
-    Training rollouts and evaluation both read the actors' inputs through this one function."""
+    Training rollouts and evaluation both read the actors' inputs through this one function. all_planes=False
+    (deciding only) leaves the lookahead planes zero when the policy does not read them; training keeps them,
+    since the centralized critic reads every actor plane."""
     features = encoded_map_features(missions, policy, chunk) if policy.uses_map_channels else None
-    return missions.actor_observations(), missions.action_masks(), features
+    planes = missions.actor_observations(lookahead=all_planes or policy.spec.lookahead)
+    return planes, missions.action_masks(), features
 
 
 class ActorTeamPolicy:
@@ -67,7 +70,7 @@ class ActorTeamPolicy:
         return cls(ActorPolicy.load(policy_path, encoder_path), **kwargs)
 
     def __call__(self, missions: BatchedMissions) -> np.ndarray:
-        planes, masks, features = observe(missions, self.policy, self.encode_chunk)
+        planes, masks, features = observe(missions, self.policy, self.encode_chunk, all_planes=False)
         e, n = masks.shape[:2]
         flat_features = None if features is None else features.reshape(e * n, *features.shape[2:])
         probabilities = self.policy.probabilities(planes.reshape(e * n, *planes.shape[2:]), masks.reshape(e * n, -1),
