@@ -1,12 +1,20 @@
 """Mission quality metrics on a belief map against the ground truth (evaluation only: uses the truth).
 
 All take full-resolution (H, W) arrays: log-odds of the belief, the binary truth, the interest map.
+`mission_metrics` computes all of them in one pass of a numba kernel (`_map_sums`): evaluation reads them for
+every mission at every step, and the four numpy passes below (exp and log over float64 copies of the map) were
+~85 % of an evaluation's time. The numpy functions stay as the definitions the kernel is tested against
+(uav_ipp_train/test/test_evaluation.py): the kernel sums in row order, not numpy's pairwise order, so the sums
+agree to ~1e-13, the counts exactly; rows are summed in the same order on any number of threads.
 """
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from uav_ipp_agent.belief import entropy_bits, probability
+from uav_ipp_agent.belief import entropy_bits, probability, run_kernel, serial_and_parallel
 
 METRIC_NAMES = ('roi_entropy', 'f1', 'rmse', 'covered_area')
 
@@ -39,7 +47,59 @@ def covered_area(seen: np.ndarray) -> float:
     return float(np.count_nonzero(seen) / seen.size)
 
 
+_SUMS = ('weighted_entropy', 'weight', 'entropy', 'squared_error', 'true_positive', 'predicted', 'actual', 'seen')
+_LN2 = math.log(2.0)
+
+
+def _map_sums_impl(logodds, truth, interest, seen, out):
+    """out[r] = the _SUMS of row r (one row per prange iteration: the rows' sums never depend on the threads)."""
+    for r in numba.prange(logodds.shape[0]):
+        weighted, weight, entropy, squared = 0.0, 0.0, 0.0, 0.0
+        true_positive, predicted, actual, covered = 0, 0, 0, 0
+        for c in range(logodds.shape[1]):
+            l = np.float64(logodds[r, c])
+            w = np.float64(interest[r, c])
+            target = truth[r, c] != 0
+            if l == 0.0:        # a prior cell: p = 0.5 and H = 1 bit exactly, nothing predicted
+                p, h = 0.5, 1.0
+            else:               # one exp: e = exp(-|l|) gives sigmoid(l) and the entropy
+                a = abs(l)
+                e = math.exp(-a)
+                p = 1.0 / (1.0 + e) if l > 0.0 else e / (1.0 + e)
+                h = (math.log1p(e) + a * e / (1.0 + e)) / _LN2
+            weighted += w * h
+            weight += w
+            entropy += h
+            error = p - (1.0 if target else 0.0)
+            squared += error * error
+            if p > 0.5:
+                predicted += 1
+                if target:
+                    true_positive += 1
+            if target:
+                actual += 1
+            if seen[r, c]:
+                covered += 1
+        out[r, 0], out[r, 1], out[r, 2], out[r, 3] = weighted, weight, entropy, squared
+        out[r, 4], out[r, 5], out[r, 6], out[r, 7] = true_positive, predicted, actual, covered
+
+
+_map_sums_serial, _map_sums_parallel = serial_and_parallel(_map_sums_impl)
+
+
 def mission_metrics(logodds: np.ndarray, truth: np.ndarray, interest: np.ndarray, seen: np.ndarray) -> dict:
-    """All metrics of METRIC_NAMES for one map."""
-    return {'roi_entropy': roi_entropy(logodds, interest), 'f1': f1_score(logodds, truth),
-            'rmse': rmse(logodds, truth), 'covered_area': covered_area(seen)}
+    """All metrics of METRIC_NAMES for one map, in one pass (module doc): the functions above, to ~1e-13."""
+    logodds, truth, interest, seen = (np.ascontiguousarray(a) for a in (logodds, truth, interest, seen))
+    if not (logodds.ndim == 2 and logodds.shape == truth.shape == interest.shape == seen.shape):
+        raise ValueError(f'mission_metrics: maps of different shapes {logodds.shape}, {truth.shape}, '
+                         f'{interest.shape}, {seen.shape}')
+    rows = np.zeros((logodds.shape[0], len(_SUMS)), np.float64)
+    run_kernel(_map_sums_serial, _map_sums_parallel, True, logodds, truth, interest, seen, rows)
+    sums = dict(zip(_SUMS, rows.sum(axis=0)))   # row after row: axis 0 is not the contiguous one
+    cells = logodds.size
+    roi = sums['weighted_entropy'] / sums['weight'] if sums['weight'] > 0 else sums['entropy'] / cells
+    denominator = sums['predicted'] + sums['actual']
+    return {'roi_entropy': float(roi),
+            'f1': 1.0 if denominator == 0 else float(2.0 * sums['true_positive'] / denominator),
+            'rmse': float(math.sqrt(sums['squared_error'] / cells)), 'covered_area': float(sums['seen'] / cells)}
+
