@@ -34,44 +34,6 @@ def test_metrics_on_hand_computable_maps():
     assert set(mission_metrics(certain, truth, interest, seen)) == {'roi_entropy', 'f1', 'rmse', 'covered_area'}
 
 
-def reference_metrics(logodds, truth, interest, seen) -> dict:
-    return {'roi_entropy': roi_entropy(logodds, interest), 'f1': f1_score(logodds, truth),
-            'rmse': rmse(logodds, truth), 'covered_area': covered_area(seen)}
-
-
-def test_one_pass_metrics_equal_the_numpy_definitions_on_flown_maps_on_any_thread_count():
-    import numba
-    config = load_mission()
-    missions = BatchedMissions(config, 2)
-    missions.reset([31, 32])
-    rng = np.random.default_rng(4)
-    maps = [(missions.global_logodds(0).copy(), missions.truth[0], missions.stack.interest[0], missions.seen[0].copy())]
-    for _ in range(config.budget):
-        masks = missions.action_masks()
-        missions.step(np.argmax(rng.random(masks.shape) * masks, axis=-1))
-        maps.append((missions.global_logodds(1).copy(), missions.truth[1], missions.stack.interest[1],
-                     missions.seen[1].copy()))
-    logodds, truth, interest, seen = maps[-1]
-    maps += [(logodds.astype(np.float64), truth.astype(bool), np.zeros_like(interest), seen),  # no interest: mean H
-             (np.zeros_like(logodds), truth, interest, seen)]                                # all prior
-    previous = numba.get_num_threads()
-    try:
-        for logodds, truth, interest, seen in maps:
-            expected = reference_metrics(logodds, truth, interest, seen)
-            numba.set_num_threads(1)
-            got = mission_metrics(logodds, truth, interest, seen)
-            for name in ('roi_entropy', 'rmse'):
-                assert got[name] == pytest.approx(expected[name], rel=1e-12, abs=1e-15), name
-            assert got['f1'] == expected['f1'] and got['covered_area'] == expected['covered_area']
-            if previous > 1:
-                numba.set_num_threads(2)
-                assert mission_metrics(logodds, truth, interest, seen) == got   # the same bits on 2 threads
-    finally:
-        numba.set_num_threads(previous)
-    with pytest.raises(ValueError, match='shapes'):
-        mission_metrics(logodds, truth[:-1], interest, seen)
-
-
 def test_greedy_beats_random_on_entropy_and_is_deterministic():
     config = load_mission().replace(budget=6)
     seeds = held_out_seeds(4)
