@@ -1,11 +1,11 @@
 """Mission quality metrics on a belief map against the ground truth (evaluation only: uses the truth).
 
 All take full-resolution (H, W) arrays: log-odds of the belief, the binary truth, the interest map.
-`mission_metrics` computes all of them in one pass of a numba kernel (`_map_sums`): evaluation reads them for
-every mission at every step, and the four numpy passes below (exp and log over float64 copies of the map) were
+`mission_metrics` computes all of them in one pass of a numba kernel (`_map_sums_impl`): evaluation reads them
+for every mission at every step, and the four numpy passes below (exp and log over float64 copies of the map) were
 ~85 % of an evaluation's time. The numpy functions stay as the definitions the kernel is tested against
-(uav_ipp_train/test/test_evaluation.py): the kernel sums in row order, not numpy's pairwise order, so the sums
-agree to ~1e-13, the counts exactly; rows are summed in the same order on any number of threads.
+(uav_ipp_sim/test/test_metrics.py): the kernel sums in row order, not numpy's pairwise order, so the sums agree
+to ~1e-13, the counts exactly; rows are summed in the same order on any number of threads.
 """
 from __future__ import annotations
 
