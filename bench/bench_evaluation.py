@@ -33,7 +33,7 @@ for package in ('uav_ipp_agent', 'uav_ipp_sim', 'uav_ipp_train'):
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from benchlib import write_report  # noqa: E402
+from benchlib import time_call, write_report  # noqa: E402
 
 from uav_ipp_agent.actor import ActorInputSpec, ActorNetwork, ActorPolicy  # noqa: E402
 from uav_ipp_agent.features import PlanningGrid  # noqa: E402
@@ -76,13 +76,7 @@ def time_metrics(config, repeats: int = 20) -> dict:
     args = missions.global_logodds(0), missions.truth[0], missions.stack.interest[0], missions.seen[0]
 
     def best(fn) -> float:
-        fn()
-        samples = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            fn()
-            samples.append(time.perf_counter() - start)
-        return min(samples) * 1e3
+        return time_call(fn, repeats)['min_s'] * 1e3
 
     previous = numba.get_num_threads()
     figures = {'numpy_ms': best(lambda: numpy_metrics(*args))}

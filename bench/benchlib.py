@@ -28,7 +28,7 @@ def machine_info() -> dict:
 
 
 def time_call(fn, repeats: int, warmup: int = 1) -> dict:
-    """Run fn repeatedly; return per-call seconds as median / p10 / p90 / mean."""
+    """Run fn repeatedly; return per-call seconds as median / p10 / p90 / mean / min (the least disturbed)."""
     for _ in range(warmup):
         fn()
     samples = []
@@ -39,7 +39,7 @@ def time_call(fn, repeats: int, warmup: int = 1) -> dict:
     samples.sort()
     return {'median_s': statistics.median(samples), 'p10_s': samples[len(samples) // 10],
             'p90_s': samples[min(len(samples) - 1, (9 * len(samples)) // 10)], 'mean_s': statistics.fmean(samples),
-            'repeats': repeats}
+            'min_s': samples[0], 'repeats': repeats}
 
 
 def write_report(name: str, figures: dict) -> pathlib.Path:
