@@ -5,7 +5,8 @@ the increment tables, the masks and the Python between kernels stay on one. A wo
 every part of a step for its own missions at once. `MissionWorkers` starts W processes; each holds a slice
 of every world it serves (contiguous missions, one `BatchedMissions` per slice, 1 numba thread), and
 `MissionWorkers.world(i)` is world i's stepping and observation surface: `reset`, `step`, `action_masks`,
-`actor_observations`, `critic_state`, `encoder_inputs`, `interest_entropy`, `interest_totals`. Every call goes
+`actor_observations`, `critic_state`, `encoder_inputs`, `interest_entropy`, `interest_totals`, and what
+`evaluation.run_missions` records: `all_metrics`, `lattice_nodes`. Every call goes
 to the workers holding a slice of that world at once and their answers are joined in mission order. The
 observations of every step (actor planes, critic state, masks: ~1.6 MB at 64 missions; and the ADR encoder's
 inputs at the size a world is built for: ~2 MB more at 30 missions) are written by the workers into a
@@ -279,3 +280,10 @@ class WorkerWorld:
 
     def interest_totals(self) -> np.ndarray:
         return self._joined('interest_totals')
+
+    def lattice_nodes(self) -> np.ndarray:
+        return self._joined('lattice_nodes')
+
+    def all_metrics(self) -> dict[str, np.ndarray]:
+        parts = self._pool.call(self._index, 'all_metrics', [()] * len(self._parts()))
+        return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}

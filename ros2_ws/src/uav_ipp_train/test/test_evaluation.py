@@ -66,6 +66,26 @@ def test_missions_fly_the_same_in_a_given_used_world():
         run_missions(config.replace(budget=4), greedy, seeds, missions=world)
 
 
+def test_missions_fly_the_same_in_a_world_of_worker_processes():
+    """run_missions(missions=WorkerWorld) (the trainer validates in its collection world when that is on the
+    mission workers): the curves of an in-process world, bit for bit; keeping maps there is refused."""
+    from uav_ipp_agent.onboard import DEFAULT_POLICY
+    from uav_ipp_sim.mission_workers import MissionWorkers
+    from uav_ipp_sim.team_policies import ActorTeamPolicy
+    config = load_mission().replace(budget=4)
+    seeds = held_out_seeds(5)
+    actor = ActorTeamPolicy.load(DEFAULT_POLICY)
+    in_process = run_missions(config, actor, seeds, missions=BatchedMissions(config, n_envs=3), keep_maps=0)
+    with MissionWorkers([(config, 3)], workers=2) as pool:
+        on_workers = run_missions(config, actor, seeds, missions=pool.world(0), keep_maps=0)
+        with pytest.raises(ValueError, match='keep_maps'):
+            run_missions(config, actor, seeds, missions=pool.world(0), keep_maps=1)
+    np.testing.assert_array_equal(in_process.paths, on_workers.paths)
+    np.testing.assert_array_equal(in_process.rewards, on_workers.rewards)
+    for name, values in in_process.metrics.items():
+        np.testing.assert_array_equal(values, on_workers.metrics[name])
+
+
 def test_policies_flown_in_worker_processes_give_the_same_curves():
     """fly_policies with 2 worker processes == in process, mission by mission: a seeded baseline, the greedy
     planner and the shipped actor; 5 missions in worlds of 2 (a padded last chunk), maps kept across chunks."""

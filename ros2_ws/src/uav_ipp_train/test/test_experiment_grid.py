@@ -6,6 +6,7 @@ import json
 import pytest
 
 from uav_ipp_train.learning import experiments_cli as experiments
+from uav_ipp_train.learning.training import without_timings
 
 
 @pytest.mark.slow
@@ -27,14 +28,13 @@ def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_p
     serial, distributed = (json.loads((tmp_path / name / 'evaluation.json').read_text()) for name in ('serial', 'ray'))
     assert serial['rows'] == distributed['rows'] and serial['paired'] == distributed['paired']
     assert {r['policy'] for r in serial['paired']} == {'coma-none-s0', 'coma-none-s1'}
-    learned = [{k: v for k, v in row.items() if not k.endswith(('_s', '_s_ci95'))} for row in serial['across_seeds']]
-    assert learned == [{k: v for k, v in row.items() if not k.endswith(('_s', '_s_ci95'))}
-                       for row in distributed['across_seeds']]
+    learned = without_timings(serial['across_seeds'])
+    assert learned == without_timings(distributed['across_seeds'])
     assert [(r['scenario'], r['encoder'], r['seeds']) for r in learned] == [('strip', 'none', [0, 1])]
     assert '## Across seeds' in (tmp_path / 'ray' / 'experiments.md').read_text()
     for seed in (0, 1):   # every learning figure of every cycle equal; only the wall times may differ
         histories = []
         for name in ('serial', 'ray'):
             with open(tmp_path / name / 'runs' / f'strip_none_s{seed}' / 'history.csv', newline='') as f:
-                histories.append([{k: v for k, v in row.items() if not k.endswith('_s')} for row in csv.DictReader(f)])
+                histories.append(without_timings(csv.DictReader(f)))
         assert histories[0] == histories[1] and len(histories[0]) == 1

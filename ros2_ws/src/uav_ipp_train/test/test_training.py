@@ -22,6 +22,7 @@ from uav_ipp_train.learning.training import (
     EarlyStopping,
     TrainConfig,
     Trainer,
+    without_timings,
 )
 
 P = len(ACTOR_PLANES)  # actor planes per UAV
@@ -31,10 +32,6 @@ TINY = TrainConfig(preset='test', scenarios=('strip',), n_envs=2, episodes_per_c
                    actor=ActorArchitecture(conv_channels=(8,), conv_strides=(2,), hidden=(16,)),
                    critic=CriticArchitecture(conv_channels=(8,), conv_strides=(2,), hidden=(16,)),
                    eval_every=1, eval_missions=2, checkpoint_every=1, threads=1)
-
-
-def comparable(history):
-    return [{k: v for k, v in row.items() if not k.endswith('_s')} for row in history]
 
 
 @pytest.mark.parametrize('learner', ['coma', 'mappo'])
@@ -52,7 +49,7 @@ def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path, lea
     for net in ('critic', 'target_critic') if learner == 'coma' else ('critic',):
         for name, tensor in straight.learner.state_dict()[net].items():
             assert torch.equal(tensor, resumed.learner.state_dict()[net][name]), (net, name)
-    assert comparable(straight.history) == comparable(resumed.history)
+    assert without_timings(straight.history) == without_timings(resumed.history)
     assert straight.evaluations == resumed.evaluations
     assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
 
@@ -70,7 +67,7 @@ def test_collection_in_worker_processes_trains_the_same_run(tmp_path):
         workers.close()
     for name, tensor in in_process.learner.state_dict()['actor'].items():
         assert torch.equal(tensor, workers.learner.actor.state_dict()[name]), name
-    assert comparable(in_process.history) == comparable(workers.history)
+    assert without_timings(in_process.history) == without_timings(workers.history)
     assert in_process.evaluations == workers.evaluations
 
 

@@ -15,7 +15,7 @@ from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_sim.team_policies import ActorTeamPolicy, encoded_map_features
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
-from uav_ipp_train.learning.training import TrainConfig, Trainer
+from uav_ipp_train.learning.training import TrainConfig, Trainer, without_timings
 
 P = len(ACTOR_PLANES)  # actor planes per UAV
 
@@ -79,9 +79,7 @@ def test_pca_collection_in_worker_processes_trains_the_same_run(tmp_path):
         workers.close()
     for name, tensor in in_process.learner.state_dict()['actor'].items():
         assert torch.equal(tensor, workers.learner.actor.state_dict()[name]), name
-    def timeless(history):   # the timings (*_s) differ from run to run
-        return [{k: v for k, v in row.items() if not k.endswith('_s')} for row in history]
-    assert timeless(in_process.history) == timeless(workers.history)
+    assert without_timings(in_process.history) == without_timings(workers.history)
     assert in_process.evaluations == workers.evaluations
 
 

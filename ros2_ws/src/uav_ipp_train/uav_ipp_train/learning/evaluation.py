@@ -46,7 +46,8 @@ def run_missions(config: MissionConfig, team_policy: TeamPolicy, seeds: Sequence
     keep_maps: how many missions (the first ones) keep their final global map and truth for plots.
     progress: optional callable(n_missions_done) for a progress bar.
     missions: fly in this world of `config` instead of a new one (its n_envs at a time; its missions are reset),
-    e.g. a trainer's collection world between collections, so validating holds no second set of maps.
+    e.g. a trainer's collection world between collections, so validating holds no second set of maps. A
+    `mission_workers.WorkerWorld` flies too (its maps stay in the workers, so keep_maps must be 0).
     A mission's curves do not depend on the batch it flies in."""
     seeds = list(seeds)
     n_steps = config.budget
@@ -58,6 +59,8 @@ def run_missions(config: MissionConfig, team_policy: TeamPolicy, seeds: Sequence
         missions = BatchedMissions(config, n_envs=min(n_envs, len(seeds)))
     elif missions.config != config:
         raise ValueError('run_missions: the given world flies another mission configuration')
+    if keep_maps and not hasattr(missions, 'global_logodds'):
+        raise ValueError('run_missions: keep_maps needs a world whose maps are in this process')
     for start in range(0, len(seeds), missions.n_envs):
         chunk = seeds[start:start + missions.n_envs]
         envs = np.arange(len(chunk))
@@ -137,10 +140,9 @@ def _fly_chunk(config: MissionConfig, name: str, path: str, seeds: list[int], wo
 
 
 def _record(missions, metrics, paths, rows, envs, t) -> None:
-    for env, row in zip(envs, rows):
-        for name, value in missions.metrics(env).items():
-            metrics[name][row, t] = value
-        paths[row, t] = missions.nodes[env]
+    for name, values in missions.all_metrics().items():
+        metrics[name][rows, t] = values[envs]
+    paths[rows, t] = missions.lattice_nodes()[envs]
 
 
 def summary_rows(results: dict) -> list[dict]:

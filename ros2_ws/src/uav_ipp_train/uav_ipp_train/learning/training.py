@@ -388,10 +388,9 @@ class Trainer:
         result: dict[str, float] = {}
         worlds = dict(self.groups)
         for name in self.config.scenarios:
-            # the collection world of the scenario when it is no larger than the validation set (its missions are
-            # reset before every collection round anyway): no second set of maps held while validating
-            world = worlds[name] if isinstance(worlds[name], BatchedMissions) and worlds[name].n_envs <= len(seeds) \
-                else None
+            # the collection world of the scenario (in process or on the workers) when it is no larger than the
+            # validation set (its missions are reset before every collection round anyway): no second set of maps
+            world = worlds[name] if worlds[name].n_envs <= len(seeds) else None
             curves = run_missions(self.missions[name], team_policy, seeds, n_envs=min(len(seeds), 10), keep_maps=0,
                                   missions=world)
             result[f'{name}/roi_entropy'] = float(curves.final('roi_entropy').mean())
@@ -560,6 +559,12 @@ class Trainer:
     def _write_json(path: Path, data) -> None:
         with atomic_write(path, 'w') as f:
             json.dump(plain_values(data, str_keys=False), f, indent=2)
+
+
+def without_timings(rows):
+    """`rows` (history rows, or table rows) without their wall-time columns (`*_s`, `*_s_ci95`): what is
+    left is what two runs of the same seed must share bit for bit, wherever and however fast they ran."""
+    return [{k: v for k, v in row.items() if not k.endswith(('_s', '_s_ci95'))} for row in rows]
 
 
 def read_checkpoint(path: str | Path) -> dict:
