@@ -107,6 +107,29 @@ def test_fitted_pca_scores_are_whitened_unless_told_otherwise():
     np.testing.assert_allclose(whitened.reconstruct(maps).numpy(), raw.reconstruct(maps).numpy(), atol=1e-5)
 
 
+def test_fits_are_the_same_bits_whatever_the_callers_thread_settings():
+    """A fit runs on its preset's threads (1 by default, recorded), not the caller's: PCA's SVDs and the
+    autoencoders' gradients both differ in their last bits between 1 and 2 threads otherwise."""
+    from threadpoolctl import threadpool_limits
+    maps = np.random.default_rng(4).random((240, 2, 64, 64), dtype=np.float32) ** 3
+    preset = resolve_preset('cpu', downsample_size=32, pca_batch_size=100, ae_epochs=2, ae_batch_size=16)
+    before = torch.get_num_threads()
+    fits = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with threadpool_limits(limits=threads):
+            pca = fit_pca(maps, preset=preset, n_components=40, progress=False)
+            ae = train_autoencoder(maps, preset=preset, seed=0, progress=False)
+            assert torch.get_num_threads() == threads   # the caller's setting is back
+        fits.append((pca, ae))
+    torch.set_num_threads(before)
+    (pca1, ae1), (pca2, ae2) = fits
+    assert torch.equal(pca1.components, pca2.components) and torch.equal(pca1.mean, pca2.mean)
+    for a, b in zip(ae1.network.state_dict().values(), ae2.network.state_dict().values()):
+        assert torch.equal(a, b)
+    assert pca1.fit_info['preset']['threads'] == ae1.fit_info['preset']['threads'] == 1
+
+
 # ---- autoencoders -----------------------------------------------------------------------------------------------
 def test_autoencoder_training_lowers_loss_and_is_seeded():
     maps = scenario_truth_maps(48)
@@ -262,12 +285,13 @@ def test_fit_cli_writes_loadable_artifact_and_tensorboard_logs(tmp_path, capsys)
     assert fit_cli_main(['--kind', 'pca', '--out', str(tmp_path / 'pca.npz'), '--components', '9',
                          '--log-dir', str(tmp_path / 'tb-pca'), *common]) == 0
     assert fit_cli_main(['--kind', 'ae', '--out', str(tmp_path / 'ae.npz'), '--epochs', '2', '--batch-size', '8',
-                         '--log-dir', str(tmp_path / 'tb-ae'), *common]) == 0
+                         '--threads', '2', '--log-dir', str(tmp_path / 'tb-ae'), *common]) == 0
     pca = load_encoder(tmp_path / 'pca.npz', expected_kind='pca', expected_input_shape=(3, 32, 32))
     ae = load_encoder(tmp_path / 'ae.npz', expected_kind='ae')
     assert pca.output_shape == (3, 3, 3) and ae.output_shape == (64,)
     assert len(pca.fit_info['data_sha256']) == 64 and pca.fit_info['preset']['name'] == 'cpu'
     assert len(ae.fit_info['history']['train_loss']) == 2
+    assert ae.fit_info['preset']['threads'] == 2 and pca.fit_info['preset']['threads'] == 1   # recorded
     assert list((tmp_path / 'tb-ae').glob('events.out.tfevents.*'))
     assert list((tmp_path / 'tb-pca').glob('events.out.tfevents.*'))
     assert '"kind": "ae"' in capsys.readouterr().out

@@ -27,6 +27,7 @@ docs/adr.md compares the two on held-out erased maps.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import time
@@ -36,6 +37,7 @@ from typing import Any, Union
 import numpy as np
 import torch
 from sklearn.decomposition import IncrementalPCA
+from threadpoolctl import threadpool_limits
 from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm
@@ -78,6 +80,9 @@ class FitPreset:
     uae_objective: str = 'gan'  # "gan" (Eq. 15: a discriminator) or "worst_erasure" (sampled best-response eraser)
     uae_adversarial_weight: float = 0.01  # weight of the generator's adversarial term (gan)
     uae_discriminator_lr: float = 2e-4
+    # CPU threads of the fit (torch and BLAS). Part of the recipe: a fit's bits depend on its thread count
+    # (IncrementalPCA's SVDs, the autoencoders' gradients), so it is pinned and recorded with the fit.
+    threads: int = 1
 
 
 PRESETS = {
@@ -90,6 +95,21 @@ def resolve_preset(preset: str | FitPreset, **overrides: Any) -> FitPreset:
     """A named or given preset with the non-None ``overrides`` applied."""
     base = PRESETS[preset] if isinstance(preset, str) else preset
     return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+
+
+@contextlib.contextmanager
+def fit_threads(n: int):
+    """Run the enclosed fit on ``n`` CPU threads, torch's and BLAS's alike, whatever the caller's settings
+    (OMP_NUM_THREADS, torch.set_num_threads); the caller's torch thread count is restored afterwards."""
+    if n < 1:
+        raise ValueError(f'threads must be >= 1, got {n}')
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        with threadpool_limits(limits=n):
+            yield
+    finally:
+        torch.set_num_threads(before)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -145,8 +165,13 @@ def _mse(reconstruction: torch.Tensor, target: np.ndarray | torch.Tensor) -> flo
 # --------------------------------------------------------------------------------------------------------------
 def fit_pca(maps: MapSource, *, preset: str | FitPreset = 'cpu', n_components: int | None = None, seed: int = 0,
             log_dir: str | None = None, progress: bool = True) -> PCAEncoder:
-    """Fit one IncrementalPCA per channel, batch by batch, on the downsampled maps."""
+    """Fit one IncrementalPCA per channel, batch by batch, on the downsampled maps (on ``preset.threads``)."""
     preset = resolve_preset(preset, pca_components=n_components)
+    with fit_threads(preset.threads):
+        return _fit_pca(maps, preset, seed, log_dir, progress)
+
+
+def _fit_pca(maps: MapSource, preset: FitPreset, seed: int, log_dir: str | None, progress: bool) -> PCAEncoder:
     started = time.perf_counter()
     data, data_sha256 = downsample_maps(maps, preset.downsample_size, max_images=preset.max_images, seed=seed,
                                         progress=progress)
@@ -285,8 +310,15 @@ def heldout_erasure_masks(n: int, size: int, preset: FitPreset, seed: int) -> to
 
 def train_autoencoder(maps: MapSource, *, adversarial: bool = False, preset: str | FitPreset = 'cpu',
                       seed: int = 0, log_dir: str | None = None, progress: bool = True) -> AutoEncoderMapEncoder:
-    """Train the ``ae`` (or, with ``adversarial``, the ``uae``) on the downsampled maps; returns the encoder."""
+    """Train the ``ae`` (or, with ``adversarial``, the ``uae``) on the downsampled maps (on ``preset.threads``);
+    returns the encoder."""
     preset = resolve_preset(preset)
+    with fit_threads(preset.threads):
+        return _train_autoencoder(maps, adversarial, preset, seed, log_dir, progress)
+
+
+def _train_autoencoder(maps: MapSource, adversarial: bool, preset: FitPreset, seed: int, log_dir: str | None,
+                       progress: bool) -> AutoEncoderMapEncoder:
     kind = 'uae' if adversarial else 'ae'
     started = time.perf_counter()
     data, data_sha256 = downsample_maps(maps, preset.downsample_size, max_images=preset.max_images, seed=seed,

@@ -16,8 +16,6 @@ import argparse
 import json
 import sys
 
-import torch
-
 from uav_ipp_agent.encoders import ENCODER_KINDS, EncoderArtifactError
 from uav_ipp_train.adr.encoder_fitting import PRESETS, fit_encoder, resolve_preset
 from uav_ipp_train.adr.map_dataset import MapDataset
@@ -31,7 +29,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--preset', choices=sorted(PRESETS), default='cpu')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--log-dir', default=None, help='TensorBoard log directory')
-    parser.add_argument('--threads', type=int, default=None, help='torch CPU threads')
     parser.add_argument('--no-progress', action='store_true')
     overrides = parser.add_argument_group('preset overrides')
     overrides.add_argument('--max-images', type=int)
@@ -45,18 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
     overrides.add_argument('--tied-weights', dest='ae_tied_weights', action='store_true', default=None)
     overrides.add_argument('--weight-decay', dest='ae_weight_decay', type=float)
     overrides.add_argument('--uae-candidates', type=int)
+    overrides.add_argument('--threads', type=int,
+                           help="CPU threads of the fit (torch and BLAS; the preset's: 1). A fit's bits depend on it")
     return parser
 
 
 _OVERRIDES = ('max_images', 'downsample_size', 'pca_components', 'pca_batch_size', 'ae_epochs', 'ae_batch_size',
-              'ae_learning_rate', 'ae_loss', 'ae_tied_weights', 'ae_weight_decay', 'uae_candidates')
+              'ae_learning_rate', 'ae_loss', 'ae_tied_weights', 'ae_weight_decay', 'uae_candidates', 'threads')
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
     try:
         preset = resolve_preset(args.preset, **{name: getattr(args, name) for name in _OVERRIDES})
         dataset = MapDataset.open(args.dataset)
