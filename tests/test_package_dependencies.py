@@ -57,13 +57,14 @@ PIP_ONLY = {
     'pettingzoo': 'pettingzoo',
     'mcap': 'mcap',
     'ray': 'ray',
+    'threadpoolctl': 'threadpoolctl',   # scikit-learn's own dependency; rosdep has no key for it
 }
 # ROS packages (rclpy, launch, launch_ros, ament_index_python, *_msgs, rcl_interfaces, builtin_interfaces,
 # this workspace's packages) are imported under their package name, which is their key.
 
 # What only training uses: a UAV installs uav_ipp_agent alone, so the agent must not pull these in.
 TRAINING_ONLY_MODULES = ('sklearn', 'tensorboard', 'torch.utils.tensorboard', 'pettingzoo', 'gymnasium',
-                         'rosbags', 'mcap', 'mcap_ros2', 'ray')
+                         'rosbags', 'mcap', 'mcap_ros2', 'ray', 'threadpoolctl')
 
 REQUIREMENTS = REPO / 'requirements' / 'python.txt'
 PIP_ONLY_HEADER = 'pip-only:'

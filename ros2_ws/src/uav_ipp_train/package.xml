@@ -36,6 +36,7 @@
        pettingzoo
        mcap
        ray
+       threadpoolctl
   -->
 
   <test_depend>python3-pytest</test_depend>
