@@ -54,23 +54,6 @@ def test_resume_gives_the_same_next_update_as_an_uninterrupted_run(tmp_path, lea
     assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
 
 
-def test_collection_in_worker_processes_trains_the_same_run(tmp_path):
-    """workers=2 steps the collection missions in two processes (uav_ipp_sim.mission_workers): the same batches,
-    so the same networks, history and validations as in process; two scenarios, one mission in one of them."""
-    config = TINY.replace(scenarios=('strip', 'corner'), n_envs=3, episodes_per_cycle=3, cycles=1)
-    in_process = Trainer(config, tmp_path / 'in_process', tensorboard=False)
-    in_process.train()
-    workers = Trainer(config.replace(workers=2), tmp_path / 'workers', tensorboard=False)
-    try:
-        workers.train()
-    finally:
-        workers.close()
-    for name, tensor in in_process.learner.state_dict()['actor'].items():
-        assert torch.equal(tensor, workers.learner.actor.state_dict()[name]), name
-    assert without_timings(in_process.history) == without_timings(workers.history)
-    assert in_process.evaluations == workers.evaluations
-
-
 def test_checkpoint_metadata_and_corruption(tmp_path):
     trainer = Trainer(TINY.replace(cycles=1), tmp_path / 'run', tensorboard=False)
     trainer.train()

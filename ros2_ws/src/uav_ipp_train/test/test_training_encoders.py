@@ -63,17 +63,21 @@ def test_pca_policy_trains_exports_and_flies_with_its_encoder(tmp_path):
         ActorPolicy.load(policy_path)
 
 
-def test_pca_collection_in_worker_processes_trains_the_same_run(tmp_path):
-    """workers=2 with a pca policy: the encoder inputs come through the workers' shared buffer (32 x 32, the
-    encoder's size), and the run is the in-process one, bit for bit."""
+@pytest.mark.parametrize('encoder', ['none', 'pca'])
+def test_collection_in_worker_processes_trains_the_same_run(tmp_path, encoder):
+    """workers=2 steps the collection missions in two processes (uav_ipp_sim.mission_workers): the same batches,
+    so the same networks, history and validations (flown on the workers too) as in process; two scenarios, one
+    mission in one of them. With pca the encoder inputs come through the workers' shared buffer (32 x 32)."""
     import torch
-    config = TINY.replace(encoder='pca', encoder_path=str(pca_artifact(tmp_path / 'pca.npz')), n_envs=3,
-                          episodes_per_cycle=3)
+    config = TINY.replace(scenarios=('strip', 'corner'), n_envs=3, episodes_per_cycle=3)
+    if encoder == 'pca':
+        config = config.replace(encoder='pca', encoder_path=str(pca_artifact(tmp_path / 'pca.npz')))
     in_process = Trainer(config, tmp_path / 'in_process', tensorboard=False)
     in_process.train()
     workers = Trainer(config.replace(workers=2), tmp_path / 'workers', tensorboard=False)
     try:
-        assert 'encoder_inputs' in workers.groups[0][1]._outputs   # the buffer holds them: no pickling per step
+        # the buffer holds the encoder inputs: no pickling per step
+        assert ('encoder_inputs' in workers.groups[0][1]._outputs) == (encoder == 'pca')
         workers.train()
     finally:
         workers.close()
