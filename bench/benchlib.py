@@ -22,8 +22,9 @@ def machine_info() -> dict:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             pass
-    from uav_ipp_agent.provenance import cpu_description
+    from uav_ipp_agent.provenance import cpu_description, source_revision
     return {'cpu_count': os.cpu_count(), 'cpu_affinity': len(os.sched_getaffinity(0)), 'cpu': cpu_description(),
+            'source': source_revision(),
             'platform': platform.platform(), 'python': platform.python_version(), 'libraries': versions}
 
 

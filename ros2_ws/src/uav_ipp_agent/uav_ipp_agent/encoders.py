@@ -68,7 +68,7 @@ from . import actor_inference
 from .atomic_files import atomic_write
 from .belief import area_matrix
 from .features import MAP_CHANNELS
-from .provenance import cpu_description
+from .provenance import cpu_description, source_revision
 
 ARTIFACT_FORMAT_VERSION = 1
 PLANNING_GRID_SIZE = 11
@@ -87,9 +87,10 @@ class EncoderArtifactError(ValueError):
 # Small helpers shared with the training side (atomic writes, versions, resampling)
 # --------------------------------------------------------------------------------------------------------------
 def library_versions() -> dict[str, str]:
-    """Versions of the libraries an artifact's numbers depend on, and the CPU (`cpu_description`)."""
+    """Versions of the libraries an artifact's numbers depend on, the CPU (`cpu_description`) and this code's
+    own revision (`source_revision`: git commit and dirty flag, None outside a checkout)."""
     versions = {'python': platform.python_version(), 'numpy': np.__version__, 'torch': torch.__version__,
-                'cpu': cpu_description()}
+                'cpu': cpu_description(), 'source': source_revision()}
     try:
         import sklearn  # only present on the training side
 

@@ -1,9 +1,13 @@
-"""Where a number was computed: the CPU description that artifacts, checkpoints and benchmark reports record.
+"""Where a number was computed: the CPU and the source revision that artifacts, checkpoints, run records and
+benchmark reports record.
 
 Kept free of torch and numba so that any process (a benchmark, a node) can name its machine cheaply."""
 from __future__ import annotations
 
+import functools
+import os
 import platform
+import subprocess
 
 
 def cpu_description() -> str:
@@ -24,3 +28,19 @@ def cpu_description() -> str:
         pass
     simd = [name for name in ('sse4_2', 'avx', 'avx2', 'fma', 'avx512f', 'avx512_vnni', 'amx_tile') if name in flags]
     return ' '.join([model, *simd])
+
+
+@functools.lru_cache(maxsize=1)
+def source_revision() -> dict | None:
+    """{'commit': the git commit of the checkout this code runs from, 'dirty': whether tracked files differ from
+    it}; None when the code is not in a git checkout (an installed package) or git is missing."""
+    here = os.path.dirname(os.path.realpath(__file__))
+    try:
+        head = subprocess.run(['git', '-C', here, 'rev-parse', 'HEAD'], capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        status = subprocess.run(['git', '-C', here, 'status', '--porcelain', '--untracked-files=no'],
+                                capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return {'commit': head.stdout.strip(), 'dirty': status.returncode != 0 or bool(status.stdout.strip())}

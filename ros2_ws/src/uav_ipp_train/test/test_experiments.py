@@ -15,9 +15,11 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
     assert experiments.main(common + ['--no-evaluation']) == 0
     for encoder in ('none', 'pca'):
         run = out / 'runs' / f'strip_{encoder}_s0'
-        config = json.loads((run / 'config.json').read_text())['train']
+        record = json.loads((run / 'config.json').read_text())
+        config = record['train']
         assert (config['cycles'], config['encoder'], config['scenarios']) == (2, encoder, ['strip'])
         assert config['eps_anneal_cycles'] == 2          # smoke anneals over 50 of 40 cycles: the same share
+        assert len(record['versions']['source']['commit']) == 40 and record['versions']['cpu']   # provenance
         assert (run / 'policy.pt').is_file()
     assert (out / 'encoders' / 'pca_strip.npz').is_file()
     assert (out / 'fig_strip.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
@@ -34,6 +36,7 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
     evaluation = json.loads((out / 'evaluation.json').read_text())
     assert {r['policy'] for r in evaluation['paired']} == {'coma-none', 'coma-pca'}
     assert evaluation['preset']['cycles'] == 2
+    assert evaluation['versions']['source'] == record['versions']['source']   # the code that evaluated
 
     from uav_ipp_train.learning import experiments as study
     flown = []

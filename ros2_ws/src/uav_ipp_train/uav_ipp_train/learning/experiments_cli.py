@@ -10,6 +10,7 @@ from pathlib import Path
 
 from uav_ipp_agent.actor import file_sha256
 from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.encoders import library_versions
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table, usable_cores
@@ -189,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     with atomic_write(out / 'experiments.md', 'w') as f:
         f.write('\n'.join(report))
     with atomic_write(out / 'evaluation.json', 'w') as f:
-        json.dump({'preset': preset.to_dict(), 'rows': rows, 'paired': paired, 'across_seeds': seed_rows,
+        json.dump({'preset': preset.to_dict(), 'versions': library_versions(), 'rows': rows, 'paired': paired,
+                   'across_seeds': seed_rows,
                    'against_none': differences,
                    'runs': {f'{s}/{e}/seed{seed}': v for (s, e), d in samples.items() for seed, v in d.items()},
                    'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()},

@@ -41,7 +41,8 @@ Default settings, and why (measured on this 2-core machine):
 
 Run folder::
 
-    config.json        the TrainConfig and the resolved mission
+    config.json        the TrainConfig, the resolved mission and the versions (code revision, libraries, CPU)
+                       of the process that last started or resumed the run
     checkpoint.pt      latest full state (actor, critic, target critic, optimizers, RNGs, counters,
                        history, early-stopping state, config, encoder hash): ``--resume`` reads it
     policy.pt          actor of the best validation score (+ policy.encoder.npz for pca / ae)
@@ -436,7 +437,9 @@ class Trainer:
     def train(self) -> dict:
         """Run until ``cycles`` or early stopping; writes policies, checkpoint and history; returns a summary."""
         cfg = self.config
-        self._write_json(self.run_dir / 'config.json', {'train': cfg.to_dict(), 'mission': self.base_mission.to_dict()})
+        # versions: of the process that last started or resumed the run (code revision, libraries, CPU)
+        self._write_json(self.run_dir / 'config.json', {'train': cfg.to_dict(), 'mission': self.base_mission.to_dict(),
+                                                        'versions': library_versions()})
         from tqdm import tqdm
         bar = tqdm(total=cfg.cycles, initial=self.cycle, desc=f'train {cfg.preset}/{cfg.encoder}', unit='cycle',
                    disable=not self.progress)
