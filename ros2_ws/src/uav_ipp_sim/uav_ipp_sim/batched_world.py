@@ -344,10 +344,10 @@ class BatchedMissions:
         return mission_metrics(self.global_logodds(env), self.truth[env], self.stack.interest[env],
                                self.seen[env])
 
-    def all_metrics(self) -> dict[str, np.ndarray]:
-        """`metrics` of every mission: (E,) float64 per metric name."""
-        rows = [self.metrics(env) for env in range(self.n_envs)]
-        return {name: np.array([row[name] for row in rows], dtype=np.float64) for name in rows[0]}
+    def all_metrics(self, envs=None) -> dict[str, np.ndarray]:
+        """`metrics` of missions `envs` (default all): float64 per metric name, in `envs`' order; {} for none."""
+        rows = [self.metrics(int(env)) for env in (range(self.n_envs) if envs is None else envs)]
+        return {name: np.array([row[name] for row in rows], dtype=np.float64) for name in (rows[0] if rows else ())}
 
     def lattice_nodes(self) -> np.ndarray:
         """(E, N, 3) lattice node of every UAV (a copy of `nodes`)."""

@@ -284,6 +284,10 @@ class WorkerWorld:
     def lattice_nodes(self) -> np.ndarray:
         return self._joined('lattice_nodes')
 
-    def all_metrics(self) -> dict[str, np.ndarray]:
-        parts = self._pool.call(self._index, 'all_metrics', [()] * len(self._parts()))
-        return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
+    def all_metrics(self, envs=None) -> dict[str, np.ndarray]:
+        """`BatchedMissions.all_metrics` of missions `envs` (ascending; default all), each on its worker."""
+        envs = np.arange(self.n_envs) if envs is None else np.asarray(envs, dtype=np.int64)
+        parts = self._parts()
+        local = [(envs[np.isin(envs, part)] - part[0]).tolist() for part in parts]
+        answers = [a for a in self._pool.call(self._index, 'all_metrics', [(ids,) for ids in local]) if a]
+        return {name: np.concatenate([a[name] for a in answers]) for name in (answers[0] if answers else ())}

@@ -140,8 +140,8 @@ def _fly_chunk(config: MissionConfig, name: str, path: str, seeds: list[int], wo
 
 
 def _record(missions, metrics, paths, rows, envs, t) -> None:
-    for name, values in missions.all_metrics().items():
-        metrics[name][rows, t] = values[envs]
+    for name, values in missions.all_metrics(envs).items():   # not the padding of a short last chunk
+        metrics[name][rows, t] = values
     paths[rows, t] = missions.lattice_nodes()[envs]
 
 
