@@ -36,7 +36,8 @@ def agent_mission_cpu(run_dir: pathlib.Path) -> list[float]:
 def run_mission(run_dir: pathlib.Path, n_agents: int, seed: int, domain_id: int) -> dict:
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
     command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
-               '--planner', 'greedy', '--set', f'n_agents={n_agents}', '--set', f'seed={seed}', '--domain-id', str(domain_id)]
+               '--planner', 'greedy', '--set', f'n_agents={n_agents}', '--set', f'seed={seed}',
+               '--domain-id', str(domain_id)]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
     if result.returncode != 0:
         raise RuntimeError(f'mission failed:\n{result.stdout}\n{result.stderr}')

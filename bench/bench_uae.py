@@ -53,7 +53,8 @@ def main(argv=None) -> int:
     summary = {}
     for name, rows in results.items():
         summary[name] = {key: {'mean': float(np.mean([r[key] for r in rows])),
-                               'std': float(np.std([r[key] for r in rows]))} for key in ('heldout_recon_mse', 'heldout_erased_recon_mse', 'fit_seconds')}
+                               'std': float(np.std([r[key] for r in rows]))}
+                         for key in ('heldout_recon_mse', 'heldout_erased_recon_mse', 'fit_seconds')}
     figures = {'config': {'missions': args.missions, 'maps': int(len(maps)), 'epochs': args.epochs,
                           'seeds': args.seeds, 'scenarios': args.scenarios, 'preset': 'cpu', 'heldout_fraction': 0.2},
                'runs': results, 'summary': summary}

@@ -9,7 +9,8 @@ import time
 
 from uav_ipp_agent.atomic_files import atomic_write
 
-RESULTS_DIR = pathlib.Path(os.environ.get('UAV_IPP_BENCH_DIR', pathlib.Path(__file__).resolve().parents[1] / 'bench-results'))
+RESULTS_DIR = pathlib.Path(os.environ.get('UAV_IPP_BENCH_DIR',
+                                          pathlib.Path(__file__).resolve().parents[1] / 'bench-results'))
 LIBRARIES = ['numpy', 'numba', 'torch', 'scikit-learn', 'opencv-python-headless', 'rclpy', 'ros-jazzy-rclpy',
              'pettingzoo']
 

@@ -193,7 +193,8 @@ def test_a_recorded_graph_mission_becomes_an_episode_and_a_report(tmp_path, ros_
 
     run = tmp_path / 'run'
     launcher = subprocess.run([sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run),
-                               '--domain-id', ros_env['ROS_DOMAIN_ID'], '--record', '--set', 'budget=3', '--planner', 'greedy',
+                               '--domain-id', ros_env['ROS_DOMAIN_ID'], '--record', '--set', 'budget=3',
+                               '--planner', 'greedy',
                                '--timeout', '90', '--no-report'],
                               env=ros_env, capture_output=True, text=True, timeout=150)
     assert launcher.returncode == 0, launcher.stdout + launcher.stderr

@@ -19,7 +19,8 @@ SEED = 3  # the UAVs start within radio range: the parity covers fusing teammate
 
 def run_graph(tmp_path, ros_env, planner, overrides, extra=()):
     run_dir = tmp_path / 'run'
-    command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir), '--planner', planner,
+    command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
+               '--planner', planner,
                '--domain-id', ros_env['ROS_DOMAIN_ID'], '--timeout', '90', *extra]
     for item in overrides:
         command += ['--set', item]

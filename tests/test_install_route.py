@@ -36,7 +36,8 @@ def test_the_venv_sees_no_system_packages_and_holds_the_pinned_stack():
 
 
 def test_every_executable_starts_the_venv_python():
-    scripts = sorted(p for p in (REPO / 'ros2_ws' / 'install').glob('*/lib/*/*') if p.is_file() and os.access(p, os.X_OK))
+    scripts = sorted(p for p in (REPO / 'ros2_ws' / 'install').glob('*/lib/*/*')
+                     if p.is_file() and os.access(p, os.X_OK))
     assert len(scripts) >= 15, scripts
     for script in scripts:
         first = script.read_text(errors='replace').splitlines()[0]

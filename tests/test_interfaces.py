@@ -87,7 +87,8 @@ def test_every_field_is_documented(msg_file):
         if not code or not field.match(code):
             continue
         previous = index - 1
-        while previous >= 0 and field.match(lines[previous].split('#')[0].strip() or '-') and '#' not in lines[previous]:
+        while (previous >= 0 and field.match(lines[previous].split('#')[0].strip() or '-')
+               and '#' not in lines[previous]):
             previous -= 1
         documented = '#' in line or (previous >= 0 and lines[previous].lstrip().startswith('#'))
         assert documented, f'{msg_file.name}:{index + 1}: field "{code}" has no comment'

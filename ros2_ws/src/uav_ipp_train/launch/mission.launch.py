@@ -13,7 +13,8 @@ follow it in RViz), output_dir, mode (lockstep | drivers), real_time_factor, sim
 every node reports as an error). With the SROS2 keystore of docs/security.md, set ROS_SECURITY_KEYSTORE,
 ROS_SECURITY_ENABLE=true and ROS_SECURITY_STRATEGY=Enforce before launching: each node then runs in its
 enclave (/uav_ipp/sim, /uav_ipp/comms_relay, /uav_ipp/uavN) with DDS authentication and access control.
-This file runs only on a full ROS 2 install (`launch`, `launch_ros`); without one, the `mission` launcher starts the same processes.
+This file runs only on a full ROS 2 install (`launch`, `launch_ros`); without one, the `mission` launcher starts the
+same processes.
 """
 import dataclasses
 import os

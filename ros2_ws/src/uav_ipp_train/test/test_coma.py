@@ -83,7 +83,8 @@ def test_td_lambda_with_lambda_one_is_the_full_monte_carlo_return():
     rewards = torch.tensor([[1.0], [2.0], [3.0], [4.0]])
     dones = torch.tensor([[False], [False], [False], [True]])
     got = td_lambda_targets(rewards, dones, torch.full((4, 1), 99.0), 0.5, 1.0)[:, 0]
-    np.testing.assert_allclose(got.numpy(), [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4, 2 + 0.5 * 3 + 0.25 * 4, 3 + 0.5 * 4, 4])
+    np.testing.assert_allclose(got.numpy(),
+                               [1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4, 2 + 0.5 * 3 + 0.25 * 4, 3 + 0.5 * 4, 4])
 
 
 def test_td_lambda_bootstraps_an_unfinished_tail():

@@ -59,13 +59,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--planner', default=GraphOptions.planner, choices=PLANNER_NAMES)
     parser.add_argument('--policy', default='', help='policy artifact for --planner coma (default: the shipped one)')
     parser.add_argument('--encoder', default='', help='encoder artifact for --planner coma (default: the recorded one)')
-    parser.add_argument('--drop-probability', type=float, default=GraphOptions.drop_probability, help='relay: per-delivery loss probability')
+    parser.add_argument('--drop-probability', type=float, default=GraphOptions.drop_probability,
+                        help='relay: per-delivery loss probability')
     parser.add_argument('--latency', type=float, default=GraphOptions.latency, help='relay: delivery delay (s)')
-    parser.add_argument('--goal-timeout', type=float, default=GraphOptions.goal_timeout, help='sim: s a UAV has to answer a step')
-    parser.add_argument('--round-timeout', type=float, default=GraphOptions.round_timeout, help='relay: s to wait for a step\'s packets')
+    parser.add_argument('--goal-timeout', type=float, default=GraphOptions.goal_timeout,
+                        help='sim: s a UAV has to answer a step')
+    parser.add_argument('--round-timeout', type=float, default=GraphOptions.round_timeout,
+                        help='relay: s to wait for a step\'s packets')
     parser.add_argument('--comms-wait-timeout', type=float, default=GraphOptions.comms_wait_timeout,
                         help='agents: s to wait for the round-end marker')
-    parser.add_argument('--startup-timeout', type=float, default=GraphOptions.startup_timeout, help='sim: s to wait for the graph')
+    parser.add_argument('--startup-timeout', type=float, default=GraphOptions.startup_timeout,
+                        help='sim: s to wait for the graph')
     parser.add_argument('--min-step-period', type=float, default=GraphOptions.min_step_period,
                         help='sim: wall s a step lasts at least (e.g. 1.0 to follow the mission live)')
     parser.add_argument('--timeout', type=float, default=600.0, help='s before the whole mission is given up')

@@ -203,7 +203,8 @@ class ComaLearner:
         joint = torch.from_numpy(np.asarray(batch.actions, dtype=np.int64))
         samples = {
             'states': states[:, :, None].expand(b, t, n, *states.shape[2:]).reshape(s, *states.shape[2:]),
-            'planes': torch.from_numpy(np.ascontiguousarray(batch.planes, dtype=np.float32)).reshape(s, *batch.planes.shape[3:]),
+            'planes': torch.from_numpy(np.ascontiguousarray(batch.planes, dtype=np.float32)).reshape(
+                s, *batch.planes.shape[3:]),
             'masks': torch.from_numpy(np.asarray(batch.masks, dtype=bool)).reshape(s, -1),
             'actions': joint.reshape(s),
             'agent_ids': torch.arange(n).repeat(b * t),
@@ -286,7 +287,8 @@ class ComaLearner:
         q_taken_all = q_all.gather(1, samples['actions'][:, None])[:, 0]
         returns = self.critic_targets(batch, samples)
         explained = 1.0 - float((returns - q_taken_all).var() / returns.var().clamp_min(1e-12))
-        return {'critic_explained_variance': explained, 'critic_loss': float(np.mean(critic_losses)), 'actor_loss': float(np.mean(actor_losses)),
+        return {'critic_explained_variance': explained, 'critic_loss': float(np.mean(critic_losses)),
+                'actor_loss': float(np.mean(actor_losses)),
                 'mean_q': float(q_taken_all.mean()), 'td_target': float(np.mean(target_means)),
                 'policy_entropy': float(np.mean(entropies)), 'advantage_abs': float(np.mean(advantages)),
                 'critic_grad_norm': float(np.mean(critic_norms)), 'actor_grad_norm': float(np.mean(actor_norms)),

@@ -118,7 +118,8 @@ def parse_policy(entry: str) -> tuple[str, tuple[str, str]]:
     if not sep:
         return entry, (entry, '')
     if not re.fullmatch(r'[A-Za-z0-9_.-]+', label) or not path:
-        raise ValueError(f'policy {entry!r}: expected LABEL=PATH (LABEL of letters, digits, _ . -) of an actor artifact')
+        raise ValueError(f'policy {entry!r}: expected LABEL=PATH (LABEL of letters, digits, _ . -) '
+                         'of an actor artifact')
     if label in BASELINE_PLANNERS:
         raise ValueError(f'policy {entry!r}: the label {label!r} is a baseline\'s name; pick another')
     return label, ('coma', path)

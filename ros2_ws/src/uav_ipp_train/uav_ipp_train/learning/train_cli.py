@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument('--data-passes', type=int, help="passes over a cycle's batch (COMA data_passes, MAPPO epochs)")
     group.add_argument('--batch-size', type=int, help='agent-samples per gradient step')
     group.add_argument('--actor-lr', type=float, help="the learner's actor Adam rate")
-    group.add_argument('--imitation-coef', type=float, help="weight of greedy_weighted's cross-entropy in the actor loss")
+    group.add_argument('--imitation-coef', type=float,
+                       help="weight of greedy_weighted's cross-entropy in the actor loss")
     parser.add_argument('--no-progress', action='store_true')
     parser.add_argument('--no-tensorboard', action='store_true')
     return parser

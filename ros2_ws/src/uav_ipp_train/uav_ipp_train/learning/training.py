@@ -4,9 +4,9 @@ One process. A *cycle* collects ``episodes_per_cycle`` complete missions with th
 (``n_envs`` missions stepped at once, split evenly over ``scenarios``; one batched actor forward for
 every mission x agent per step; actions sampled from the bounded policy with the annealed ``eps``),
 then runs one learner update: `coma.ComaLearner` (the paper's method, ``learner='coma'``) or
-`mappo.MappoLearner` (``learner='mappo'``: value critic, GAE, clipped objective). Every ``eval_every`` cycles (and before the first) the greedy
-actor flies fixed validation missions (`evaluation.run_missions`); the windowed validation metric drives
-early stopping, and the best evaluation's actor is exported as ``policy.pt``.
+`mappo.MappoLearner` (``learner='mappo'``: value critic, GAE, clipped objective). Every ``eval_every``
+cycles (and before the first) the greedy actor flies fixed validation missions (`evaluation.run_missions`);
+the windowed validation metric drives early stopping, and the best evaluation's actor is exported as ``policy.pt``.
 
 Seeds: everything derives from ``TrainConfig.seed`` (torch init, action sampling, minibatch order);
 training mission k uses seed ``TRAIN_SEED_BASE + 10_000_000 * seed + k``, validation missions
@@ -517,7 +517,8 @@ class Trainer:
         trainer = cls(config, checkpoint.parent, progress=progress, tensorboard=tensorboard,
                       mission=load_mission(state['mission']))
         if trainer.encoder_sha256 != state['encoder']['sha256']:
-            raise CheckpointError(f'checkpoint {checkpoint} was trained with encoder sha256 {state["encoder"]["sha256"]}, '
+            raise CheckpointError(f'checkpoint {checkpoint} was trained with encoder sha256 '
+                                  f'{state["encoder"]["sha256"]}, '
                                   f'the run folder holds {trainer.encoder_sha256}')
         try:
             trainer.learner.load_state_dict(state['learner'])
@@ -529,7 +530,8 @@ class Trainer:
         trainer.rng.bit_generator.state = state['rng']['numpy']
         torch.set_rng_state(state['rng']['torch'])
         trainer.stopper.load_state_dict(state['early_stopping'])
-        trainer.best, trainer.history, trainer.evaluations = state['best'], list(state['history']), list(state['evaluations'])
+        trainer.best = state['best']
+        trainer.history, trainer.evaluations = list(state['history']), list(state['evaluations'])
         # A run extended past an early stop gets a fresh patience; otherwise the stop stands.
         trainer.stopped = bool(state['stopped']) and cycles is None
         if state['stopped'] and cycles is not None:
