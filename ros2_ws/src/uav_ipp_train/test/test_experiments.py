@@ -37,6 +37,9 @@ def test_experiments_train_plot_evaluate_and_skip_finished_runs(tmp_path, monkey
     assert {r['policy'] for r in evaluation['paired']} == {'coma-none', 'coma-pca'}
     assert evaluation['preset']['cycles'] == 2
     assert evaluation['versions']['source'] == record['versions']['source']   # the code that evaluated
+    assert '## Per run' in report and '| strip | pca | 0 | 2 |' in report
+    assert evaluation['runs']['strip/pca/seed0']['cycles'] == 2
+    assert evaluation['runs']['strip/pca/seed0']['takeoff_cycle'] is None      # 2 cycles: shorter than the window
 
     from uav_ipp_train.learning import experiments as study
     flown = []
@@ -135,3 +138,22 @@ def test_run_summary_averages_the_last_cycles_and_takes_the_median_cost():
     assert summary['final_mean_q'] == pytest.approx(-15.5) and summary['final_policy_entropy'] == 1.0
     assert summary['early_team_reward'] == pytest.approx(np.mean(cycles[:10]) / 10)
     assert (summary['collect_s'], summary['update_s'], summary['cycle_s']) == (1.0, 2.0, 3.0)   # one slow cycle ignored
+    assert summary['fastest_cycle_s'] == 3.0
+
+
+def test_takeoff_is_the_first_window_above_the_threshold_and_the_run_table_counts_the_runs_that_ended_above():
+    import numpy as np
+
+    from uav_ipp_train.learning.experiments import markdown_run_table, takeoff_cycle
+    cycles = np.arange(1, 41, dtype=float)
+    reward = np.where(cycles > 20, 0.3, 0.0)                 # up from cycle 21: the 10-cycle mean passes 0.1 at 24
+    assert takeoff_cycle({'cycle': cycles, 'team_reward': reward}, window=10, threshold=0.1) == 24
+    assert takeoff_cycle({'cycle': cycles, 'team_reward': np.full(40, 0.09)}, window=10, threshold=0.1) is None
+    assert takeoff_cycle({'cycle': cycles[:5], 'team_reward': reward[:5] + 1}, window=10) is None   # too short
+    runs = {('corner', 'pca', 0): {'cycles': 320, 'final_team_reward': 0.276, 'takeoff_cycle': 112,
+                                   'fastest_cycle_s': 1.449},
+            ('corner', 'pca', 1): {'cycles': 280, 'final_team_reward': 0.05, 'takeoff_cycle': None}}
+    table = markdown_run_table(runs)
+    assert '| corner | pca | 0 | 320 | +0.276 | 112 | 1.45 |' in table
+    assert '| corner | pca | 1 | 280 | +0.050 | - | - |' in table
+    assert 'corner pca 1 of 2' in table

@@ -51,6 +51,7 @@ CURVES = (('team_reward', 'team reward per step'), ('mean_q', 'mean Q of the tak
           ('policy_entropy', 'policy entropy (nats)'))
 COST_COLUMNS = ('collect_s', 'update_s')
 FINAL_WINDOW = 10   # cycles averaged for a run's final training figures
+TAKEOFF_REWARD = 0.1   # a run has learned ("took off") once its FINAL_WINDOW-cycle mean team reward passes this
 
 
 def scenario_mission(base: MissionConfig, scenario: str) -> MissionConfig:
@@ -120,7 +121,8 @@ def read_history(run_dir: Path) -> dict[str, np.ndarray]:
 def run_summary(history: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> dict[str, float]:
     """A run's end of training: team reward, Q and policy entropy averaged over its last ``window`` cycles; its
     early training: the team reward averaged over the first half of its cycles (how fast it learns, the paper's
-    "AE ahead early"); and its median cycle cost (collect, update and their sum, seconds)."""
+    "AE ahead early"); its median cycle cost (collect, update and their sum, seconds) and its fastest cycle,
+    the one least disturbed by whatever else shared the machine."""
     summary = {f'final_{key}': float(history[key][-window:].mean()) for key, _ in CURVES}
     summary['early_team_reward'] = float(history['team_reward'][:max(1, len(history['team_reward']) // 2)].mean())
     for key in COST_COLUMNS:
@@ -128,7 +130,38 @@ def run_summary(history: dict[str, np.ndarray], window: int = FINAL_WINDOW) -> d
             summary[key] = float(np.median(history[key]))
     if all(key in history for key in COST_COLUMNS):
         summary['cycle_s'] = float(np.median(history['collect_s'] + history['update_s']))
+        summary['fastest_cycle_s'] = float(np.min(history['collect_s'] + history['update_s']))
     return summary
+
+
+def takeoff_cycle(history: dict[str, np.ndarray], window: int = FINAL_WINDOW,
+                  threshold: float = TAKEOFF_REWARD) -> int | None:
+    """The cycle that ends the first ``window`` cycles whose mean team reward exceeds ``threshold``: when the
+    run started to learn; None if it never did."""
+    reward = history['team_reward']
+    if len(reward) < window:
+        return None
+    means = np.convolve(reward, np.ones(window) / window, mode='valid')
+    above = np.flatnonzero(means > threshold)
+    return int(history['cycle'][above[0] + window - 1]) if above.size else None
+
+
+def markdown_run_table(runs: dict[tuple[str, str, int], dict]) -> str:
+    """One row per run (``runs[(scenario, encoder, seed)]`` = `run_summary` plus ``cycles`` and
+    ``takeoff_cycle``), then per cell how many of its runs ended above `TAKEOFF_REWARD`."""
+    lines = ['| scenario | encoder | seed | cycles | final team reward | took off at cycle | fastest cycle s |',
+             '|---|---|---|---|---|---|---|']
+    cells: dict[tuple[str, str], list[float]] = {}
+    for (scenario, encoder, seed), run in runs.items():
+        takeoff = '-' if run['takeoff_cycle'] is None else str(run['takeoff_cycle'])
+        fastest = f"{run['fastest_cycle_s']:.2f}" if 'fastest_cycle_s' in run else '-'
+        lines.append(f"| {scenario} | {encoder} | {seed} | {run['cycles']} | {run['final_team_reward']:+.3f} | "
+                     f'{takeoff} | {fastest} |')
+        cells.setdefault((scenario, encoder), []).append(run['final_team_reward'])
+    lines += ['', f'Ended above {TAKEOFF_REWARD:+.1f} (final team reward): ' + ', '.join(
+        f'{scenario} {encoder} {sum(r > TAKEOFF_REWARD for r in finals)} of {len(finals)}'
+        for (scenario, encoder), finals in cells.items()) + '.']
+    return '\n'.join(lines) + '\n'
 
 
 def across_seeds(samples: dict[tuple[str, str], dict[int, dict[str, float]]]) -> list[dict]:

@@ -18,21 +18,24 @@ from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
     ENCODERS,
     FINAL_WINDOW,
+    TAKEOFF_REWARD,
     across_seeds,
     against_reference,
     encoder_artifact,
     evaluate_policies,
+    markdown_run_table,
     markdown_seed_table,
     plot_training_curves,
     read_history,
     run_summary,
     scenario_mission,
+    takeoff_cycle,
 )
 from uav_ipp_train.learning.training import PRESETS
 
 SEED_METRICS = ('roi_entropy', 'f1', 'return')   # held-out metrics carried into the across-seeds tables
 SEED_FIGURES = ('final_team_reward', 'final_mean_q', 'final_policy_entropy', 'early_team_reward', 'roi_entropy', 'f1',
-                'cycle_s')
+                'cycle_s', 'fastest_cycle_s')
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         policies: dict[str, dict[str, Path]] = {}
         figures = []
         samples: dict[tuple[str, str], dict[int, dict[str, float]]] = {}   # per cell: final figures, then metrics
+        progress_by_run: dict[tuple[str, str, int], dict] = {}              # per run: cycles, take-off
         for scenario in args.scenarios:
             histories = {}
             for cell, path in zip(cells, paths):
@@ -146,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
                     history = read_history(cell.run_dir)
                     histories.setdefault(cell.encoder, []).append(history)
                     samples.setdefault((scenario, cell.encoder), {})[cell.seed] = run_summary(history)
+                    progress_by_run[(scenario, cell.encoder, cell.seed)] = {
+                        'cycles': len(history['team_reward']), 'takeoff_cycle': takeoff_cycle(history)}
             figures.append(plot_training_curves(scenario, histories, out / f'fig_{scenario}.png', args.smooth))
         if args.no_evaluation:
             print(f'experiments: trained {sum(map(len, policies.values()))} runs, wrote {len(figures)} figures '
@@ -172,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f'experiments: error: {error}', file=sys.stderr)
         return 2
     table = markdown_table(rows)
+    runs = {(s, e, seed): {**v, **progress_by_run[(s, e, seed)]} for (s, e), d in samples.items()
+            for seed, v in d.items()}
     seed_rows, differences = across_seeds(samples), against_reference(samples)
     report = ['# ADR experiments', '',
               f'Preset `{preset.preset}`, {preset.cycles} cycles per run at most, seeds {seeds}; '
@@ -183,17 +191,21 @@ def main(argv: list[str] | None = None) -> int:
               f'## Across seeds (mean [95 % t interval] over {len(seeds)} training seeds per cell)', '',
               f'Final training figures: the mean of the last {FINAL_WINDOW} cycles of a run; early team reward: the '
               'mean of its first half; held-out metrics: the mean over the evaluation missions of its best '
-              'checkpoint; cost: the median cycle (s).', '',
+              'checkpoint; cost: the median cycle and the fastest, the one least disturbed by other load (s).', '',
               markdown_seed_table(seed_rows, SEED_FIGURES), '',
               'Each encoder minus `none` in the same scenario, paired by training seed:', '',
-              markdown_seed_table(differences, SEED_FIGURES, extra=' vs'), '']
+              markdown_seed_table(differences, SEED_FIGURES, extra=' vs'), '',
+              '## Per run', '',
+              f'Took off at cycle: the cycle ending the first {FINAL_WINDOW} cycles whose mean team reward passed '
+              f'{TAKEOFF_REWARD:+.1f} (- : never); cycles: how many it ran (fewer than the preset\'s: stopped early).',
+              '', markdown_run_table(runs), '']
     with atomic_write(out / 'experiments.md', 'w') as f:
         f.write('\n'.join(report))
     with atomic_write(out / 'evaluation.json', 'w') as f:
         json.dump({'preset': preset.to_dict(), 'versions': library_versions(), 'rows': rows, 'paired': paired,
                    'across_seeds': seed_rows,
                    'against_none': differences,
-                   'runs': {f'{s}/{e}/seed{seed}': v for (s, e), d in samples.items() for seed, v in d.items()},
+                   'runs': {f'{s}/{e}/seed{seed}': v for (s, e, seed), v in runs.items()},
                    'policies': {s: {e: str(p) for e, p in d.items()} for s, d in policies.items()},
                    'evaluation_keys': keys}, f, indent=2)
     print(table)
