@@ -128,7 +128,7 @@ class BagRecorder(Node):
                 self.get_logger().error(f'not recording {topic}: {exc}')
                 continue
             self._recorded[topic] = self.create_subscription(
-                cls, topic, lambda data, topic=topic: self.record(topic, data),
+                cls, topic, lambda data, info, topic=topic: self.record(topic, data, info.get('received_timestamp')),
                 qos.matching(publishers, SUBSCRIPTION_DEPTH), raw=True)
             self.get_logger().info(f'recording {topic} [{msgtype}]')
 
@@ -140,8 +140,12 @@ class BagRecorder(Node):
             self.get_logger().warning(f'{msgtype}: publishers announce {announced}, the installed definition '
                                       f'hashes to {local}; the bag stores the installed definition')
 
-    def record(self, topic: str, data: bytes) -> None:
-        self.writer.write(topic, self.get_clock().now().nanoseconds, data)
+    def record(self, topic: str, data: bytes, received_ns: int | None = None) -> None:
+        """Store a message at the time the middleware received it (as rosbag2 does), not when this callback
+        ran: the first message of a topic waits for its writer entry, and an executor busy with a flush or a
+        discovery pass would otherwise shift every queued message's stamp."""
+        stamp = received_ns if received_ns else self.get_clock().now().nanoseconds
+        self.writer.write(topic, stamp, data)
 
     def flush(self) -> None:
         self.writer.flush()
