@@ -121,7 +121,9 @@ def test_forged_team_messages_a_second_sim_and_a_duplicate_agent_change_nothing_
     assert comms['counts']['forwarded'] == clean_run[2]['counts']['forwarded'] > 0      # nothing forged got through
     for uav, agent in enumerate(agents):
         assert int(agent['unauthenticated_messages']) >= 8, uav    # markers, packets, the forged mission states
-        assert int(agent['rejected_images']) + int(agent['rejected_poses']) >= 2, uav   # frames the sim did not attest
+        # frames the sim did not attest, counted whether they arrive before the sim's (held until the signed
+        # state), after it, or after the step was measured (the forger sends 2 of each per step and UAV)
+        assert int(agent['rejected_images']) >= 4 and int(agent['rejected_poses']) >= 4, (uav, agent)
         assert int(agent['publisher_alarms']) >= 1 and int(agent['conflicting_packets']) == 0, uav
         assert int(agent['fused_packets']) == int(clean_run[1][uav]['fused_packets']) > 0, uav   # all shared
     assert int(sim['rejected_goals'].sum()) >= 4                   # goals their agents did not confirm

@@ -69,6 +69,7 @@ from .team_auth import FRAME_DIGEST_BYTES, TeamKeyError, frame_digest, node_team
 from .waypoint_cycle import CycleConfig, CycleState, WaypointCycle
 
 LOG_BURST = 10  # rejection log lines per counter and second (all are counted)
+MAX_FRAMES_PER_STAMP = 4  # lock-step with a key: frames of one stamp held until its signed state is here
 
 # Timers run on the steady clock: with use_sim_time the ROS clock stands still until the sim starts it.
 WALL_CLOCK = RosClock(clock_type=ClockType.STEADY_TIME)
@@ -172,8 +173,10 @@ class AgentNode(Node):
         self.state = AgentStatus.STATE_STARTING
         self.message = ''
         self.last_action = 255
-        self._images: dict[int, tuple] = {}          # stamp ns -> (validated likelihood, digest), waiting for its pose
-        self._poses: dict[int, tuple] = {}           # stamp ns -> (validated position, digest), waiting for its image
+        # stamp ns -> {digest: validated likelihood / position}, waiting for the other half and, with a key, for
+        # the signed state that says which of the frames claiming the stamp is the sim's (without one: the newest)
+        self._images: dict[int, dict[bytes, np.ndarray]] = {}
+        self._poses: dict[int, dict[bytes, np.ndarray]] = {}
         self._attested: dict[int, bytes] = {}        # stamp ns -> this UAV's frame digests in the signed state
         self._last_measured_ns = -1
         self._step_stamp = None
@@ -234,14 +237,12 @@ class AgentNode(Node):
         stamp = stamp_ns(msg.header.stamp)
         if self.drivers:
             return self._cycle_input(lambda now: self.cycle.on_image(stamp * 1e-9, image, now))
-        if stamp <= self._last_measured_ns:
-            return  # a resend of a measurement already taken
+        if stamp < self._last_measured_ns:
+            return  # older than the measurement already taken
         digest = frame_digest(bytes(msg.data))
-        if not self._frame_attested(stamp, digest, 0, REJECTED_IMAGES, 'image'):
-            return
-        self._images[stamp] = (image, digest)
-        self._trim(self._images, self._sim_stamp)
-        self._try_measure(stamp)
+        # at the measured stamp: the sim's resend is dropped quietly, another frame is counted
+        if self._frame_attested(stamp, digest, 0, REJECTED_IMAGES, 'image') and stamp > self._last_measured_ns:
+            self._hold(self._images, stamp, digest, image, REJECTED_IMAGES, 'image')
 
     @guarded
     def on_pose(self, msg: PoseStamped):
@@ -259,13 +260,21 @@ class AgentNode(Node):
                                                   f'measured ({self._last_measured_ns} ns)')
         except Rejected as rejection:
             return self._rejected(rejection)
-        if stamp == self._last_measured_ns:
-            return  # a resend of the measurement already taken
         digest = frame_digest(pose_bytes(position))
-        if not self._frame_attested(stamp, digest, 1, REJECTED_POSES, 'pose'):
-            return
-        self._poses[stamp] = (position, digest)
-        self._trim(self._poses, self._sim_stamp)
+        if self._frame_attested(stamp, digest, 1, REJECTED_POSES, 'pose') and stamp > self._last_measured_ns:
+            self._hold(self._poses, stamp, digest, position, REJECTED_POSES, 'pose')
+
+    def _hold(self, buffer: dict, stamp: int, digest: bytes, value, counter: str, kind: str):
+        """Buffer a frame until its other half (and, with a key, the signed state of its stamp) is here."""
+        candidates = buffer.setdefault(stamp, {})
+        if not self.auth.enabled:
+            candidates.clear()  # no way to tell the sim's frame from another: the newest is measured
+        elif digest not in candidates and len(candidates) >= MAX_FRAMES_PER_STAMP:
+            self.core.counts[counter] += 1   # the sim re-sends its own to a UAV that has not answered
+            return self._rejected(Rejected(counter, f'more than {MAX_FRAMES_PER_STAMP} {kind}s stamped {stamp} ns '
+                                                    'before the signed state of that step: dropped'))
+        candidates[digest] = value
+        self._trim(buffer, self._sim_stamp)
         self._try_measure(stamp)
 
     def _frame_attested(self, stamp: int, digest: bytes, part: int, counter: str, kind: str) -> bool:
@@ -406,21 +415,21 @@ class AgentNode(Node):
 
     # ---- the step -------------------------------------------------------------------------------
     def _try_measure(self, stamp: int):
-        if stamp not in self._images or stamp not in self._poses:
-            return
         if self.auth.enabled:
             if stamp not in self._attested:
                 return  # the signed mission state of this step says which frames are the sim's
             for buffer, part, counter, kind in ((self._images, 0, REJECTED_IMAGES, 'image'),
                                                 (self._poses, 1, REJECTED_POSES, 'pose')):
-                if not self._frame_attested(stamp, buffer[stamp][1], part, counter, kind):
-                    del buffer[stamp]  # the sim re-sends its own frame to a UAV that has not answered
-                    return
+                candidates = buffer.get(stamp, {})
+                for digest in [d for d in candidates if not self._frame_attested(stamp, d, part, counter, kind)]:
+                    del candidates[digest]  # counted; the sim re-sends its own to a UAV that has not answered
+        if not self._images.get(stamp) or not self._poses.get(stamp):
+            return
         if self.core.awaiting_round:  # a newer measurement while the round is open: decide on what we have
             self.get_logger().warning(f'new measurement before step {self.core.step} closed: deciding now')
             self.core.close_round(self.core.step)
             self._try_decide()
-        (image, _), (position, _) = self._images.pop(stamp), self._poses.pop(stamp)
+        image, position = (next(reversed(buffer.pop(stamp).values())) for buffer in (self._images, self._poses))
         for buffer in (self._images, self._poses):
             for old in [s for s in buffer if s <= stamp]:
                 del buffer[old]
