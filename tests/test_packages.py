@@ -48,8 +48,9 @@ def test_executables_start(name, ros_env):
         assert 'usage' in (result.stdout + result.stderr).lower(), f'{exe} --help printed no usage'
 
 
-# The ROS adapters: node executables and the one QoS contract module every node imports.
-ROS_ADAPTER_MODULES = {'qos.py'}
+# The ROS adapters: node executables, the one QoS contract module every node imports and the process around
+# every node (node_process.run_node).
+ROS_ADAPTER_MODULES = {'qos.py', 'node_process.py'}
 
 
 def imports_of(module: pathlib.Path) -> set[str]:

@@ -42,7 +42,6 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Path
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from uav_ipp_msgs.msg import AgentStatus, CommsPacket, MissionState
@@ -51,6 +50,7 @@ from . import qos
 from .atomic_files import atomic_write
 from .graph_watch import PublisherWatch
 from .mission import MissionConfigError
+from .node_process import run_node, spin_until
 from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
 from .packets import pack_patches
 from .rejections import COUNTERS, REJECTED_IMAGES, REJECTED_POSES, UNAUTHENTICATED, Rejected
@@ -581,24 +581,17 @@ def main(args=None):
         '--ros-args -r __ns:=/uavN -p uav_id:=N --params-file mission.yaml [-p planner:=greedy|lawnmower|random|coma '
         '-p policy_path:=...].')
     parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = AgentNode()
-        while rclpy.ok() and node.exit_code is None:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        return node.exit_code or 0
-    except StartupError as error:
-        print(f'agent_node: refusing to start: {error}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        if node is not None and node.state != AgentStatus.STATE_STARTING:
+
+    def run(node: AgentNode):
+        spin_until(node, lambda: node.exit_code is not None)
+        return node.exit_code
+
+    def interrupted(node: AgentNode):
+        if node.state != AgentStatus.STATE_STARTING:
             node.write_record()  # stopped before the end: keep what was collected
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+    return run_node('agent_node', argv, AgentNode, run, refusals={StartupError: (2, 'refusing to start: ')},
+                    interrupted=interrupted)
 
 
 if __name__ == '__main__':

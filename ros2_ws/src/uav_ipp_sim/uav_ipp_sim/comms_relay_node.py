@@ -36,7 +36,6 @@ import rclpy
 from geometry_msgs.msg import PoseArray
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from uav_ipp_msgs.msg import CommsPacket, MissionState
@@ -45,6 +44,7 @@ from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
+from uav_ipp_agent.node_process import run_node, spin_until
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
 from uav_ipp_agent.team_auth import TeamKeyError, node_team_auth
 
@@ -345,24 +345,13 @@ def main(args=None):
                                      'node). Run with --ros-args --params-file mission.yaml '
                                      '[-p drop_probability:=0.3 -p latency:=0.05].')
     parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = CommsRelayNode()
-        while rclpy.ok() and node.exit_code is None:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        return node.exit_code or 0
-    except MissionConfigError as error:
-        print(f'comms_relay: invalid configuration: {error}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.write_record()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+    def run(node: CommsRelayNode):
+        spin_until(node, lambda: node.exit_code is not None)
+        return node.exit_code
+
+    return run_node('comms_relay', argv, CommsRelayNode, run,
+                    refusals={MissionConfigError: (2, 'invalid configuration: ')}, finish=CommsRelayNode.write_record)
 
 
 if __name__ == '__main__':

@@ -53,7 +53,6 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseArray, PoseStamped, TransformStamped
 from nav_msgs.msg import OccupancyGrid
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
@@ -65,6 +64,7 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.lattice import HOLD
 from uav_ipp_agent.mission import MissionConfigError
+from uav_ipp_agent.node_process import run_node, spin_for, spin_until
 from uav_ipp_agent.ros_messages import (
     camera_info_msg,
     declare_mission,
@@ -705,27 +705,19 @@ def main(args=None):
     if mode not in MODES:
         print(f'sim_node: mode {mode!r} is not one of {", ".join(MODES)}', file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = DriversSimNode() if mode == 'drivers' else SimNode()
-        while rclpy.ok() and node.phase not in (FINISHED, ABORTED):
-            rclpy.spin_once(node, timeout_sec=0.1)
-        deadline = time.monotonic() + 0.5  # linger: late joiners get the final transient-local state
-        while rclpy.ok() and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.05)
+
+    def run(node: SimNodeBase):
+        spin_until(node, lambda: node.phase in (FINISHED, ABORTED))
+        spin_for(node, 0.5)  # linger: late joiners get the final transient-local state
         return 0 if node.phase == FINISHED else 1
-    except MissionConfigError as error:
-        print(f'sim_node: invalid mission: {error}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        if node is not None and node.phase not in (FINISHED, ABORTED):
+
+    def interrupted(node: SimNodeBase):
+        if node.phase not in (FINISHED, ABORTED):
             node.write_record()  # keep what was simulated so far
         return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+    return run_node('sim_node', argv, DriversSimNode if mode == 'drivers' else SimNode, run,
+                    refusals={MissionConfigError: (2, 'invalid mission: ')}, interrupted=interrupted)
 
 
 if __name__ == '__main__':

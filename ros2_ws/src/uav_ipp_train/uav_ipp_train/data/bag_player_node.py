@@ -18,14 +18,13 @@ import re
 import sys
 import time
 
-import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock as ClockMsg
 
+from uav_ipp_agent.node_process import run_node
 from uav_ipp_train.data.bag_io import BagError, BagReader, BagTopic
 from uav_ipp_train.data.bag_recorder_node import message_class
 
@@ -155,10 +154,8 @@ def main(argv=None) -> int:
     if not bag.complete:
         print(f'play: warning: {args.bag} was not finalized; playing the {bag.message_count} readable messages',
               file=sys.stderr)
-    rclpy.init(args=argv)
-    player = None
-    try:
-        player = BagPlayer(bag, args.rate, args.clock, args.topics, args.exclude)
+
+    def run(player: BagPlayer):
         end = time.monotonic() + args.delay
         while time.monotonic() < end and player.context.ok():
             time.sleep(_SLEEP_SLICE)
@@ -171,17 +168,12 @@ def main(argv=None) -> int:
         end = time.monotonic() + args.hold
         while time.monotonic() < end and player.context.ok():
             time.sleep(_SLEEP_SLICE)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:
-        print(f'play: error: {exc}', file=sys.stderr)
-        return 2
+
+    try:
+        return run_node('play', argv, lambda: BagPlayer(bag, args.rate, args.clock, args.topics, args.exclude), run,
+                        refusals={ValueError: (2, 'error: ')})
     finally:
-        if player is not None:
-            player.destroy_node()
-        rclpy.try_shutdown()
         bag.close()
-    return 0
 
 
 if __name__ == '__main__':

@@ -22,17 +22,15 @@ import argparse
 import datetime
 import importlib
 import re
-import signal
 import sys
 import time
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
 from uav_ipp_agent import qos
+from uav_ipp_agent.node_process import run_node, spin
 from uav_ipp_train.data.bag_io import (
     MISSION_TOPIC_PATTERN,
     BagError,
@@ -191,26 +189,16 @@ def main(argv=None) -> int:
               f'({reader.truncated_bytes} trailing bytes unreadable)')
         return 0
     regex = args.regex if args.regex is not None else ('' if args.topics else MISSION_TOPIC_PATTERN)
-    rclpy.init(args=argv)
-    recorder = None
-    try:
-        recorder = BagRecorder(output, args.topics, regex, args.all, args.compression, args.flush_period,
-                               args.discovery_period, args.max_duration)
-        rclpy.spin(recorder)
-    except (KeyboardInterrupt, ExternalShutdownException, SystemExit):
-        pass
-    except BagError as exc:
-        print(f'record: error: {exc}', file=sys.stderr)
-        return 1
-    finally:
-        # A second signal must not interrupt finalizing the bag.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if recorder is not None:
-            recorder.close()
-            recorder.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+    def run(recorder: BagRecorder):
+        try:
+            spin(recorder)
+        except SystemExit:
+            pass   # --max-duration reached
+
+    return run_node('record', argv, lambda: BagRecorder(output, args.topics, regex, args.all, args.compression,
+                                                        args.flush_period, args.discovery_period, args.max_duration),
+                    run, refusals={BagError: (1, 'error: ')}, finish=BagRecorder.close)
 
 
 if __name__ == '__main__':

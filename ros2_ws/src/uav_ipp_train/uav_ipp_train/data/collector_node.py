@@ -18,17 +18,15 @@ the step's actions, the reward of the step and terminated/truncated on the last 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from uav_ipp_msgs.msg import MissionState, Transition
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.mission import MissionConfigError
+from uav_ipp_agent.node_process import run_node, spin
 from uav_ipp_train.data.bag_io import BagError, BagReader
 from uav_ipp_train.data.bag_transitions import episodes_from_graph_bag
 from uav_ipp_train.data.episode_dataset import (
@@ -125,21 +123,8 @@ def main(argv=None) -> int:
             print(f'collector: error: {exc}', file=sys.stderr)
             return 1
         return 0
-    rclpy.init(args=argv)
-    collector = None
-    try:
-        collector = Collector(args.output, args.topic, not args.drop_incomplete)
-        rclpy.spin(collector)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second signal must not cut the last write short
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if collector is not None:
-            collector.close()
-            collector.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node('collector', argv, lambda: Collector(args.output, args.topic, not args.drop_incomplete), spin,
+                    finish=Collector.close)
 
 
 if __name__ == '__main__':

@@ -26,13 +26,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 
-import rclpy
 from geometry_msgs.msg import PoseStamped
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
@@ -42,6 +39,7 @@ from uav_ipp_agent import qos
 from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, save_policy
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfigError, load_mission
+from uav_ipp_agent.node_process import run_node, spin
 from uav_ipp_agent.onboard import DEFAULT_POLICY
 from uav_ipp_train.data.bag_transitions import MissionInputs, episodes_from_inputs
 from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_dataset_info, write_episode
@@ -197,24 +195,12 @@ def main(argv=None) -> int:
     if args.every < 1 or args.updates < 1:
         print('trainer: --every and --updates must be >= 1', file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
-    node = None
-    try:
-        node = TrainerNode(args)
-        rclpy.spin(node)
-    except (MissionConfigError, PolicyArtifactError, OSError) as error:
-        print(f'trainer: {error}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second signal must not cut a write short
-        if node is not None:
-            print(f'trainer: {node.missions} missions, {len(node.written)} episode files, {node.rounds} rounds',
-                  flush=True)
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+    def finish(node: TrainerNode):
+        print(f'trainer: {node.missions} missions, {len(node.written)} episode files, {node.rounds} rounds', flush=True)
+
+    return run_node('trainer', argv, lambda: TrainerNode(args), spin, finish=finish,
+                    refusals={error: (2, '') for error in (MissionConfigError, PolicyArtifactError, OSError)})
 
 
 if __name__ == '__main__':
