@@ -26,6 +26,7 @@ def run_node(prog: str, argv: list[str], make_node: Callable[[], Node], run: Cal
              finish: Callable[[Node], None] | None = None) -> int:
     """Run one node in this process; returns the process's exit code (see the module doc)."""
     refusals = refusals or {}
+    handlers = {}
     rclpy.init(args=argv)
     node = None
     try:
@@ -36,9 +37,10 @@ def run_node(prog: str, argv: list[str], make_node: Callable[[], Node], run: Cal
         print(f'{prog}: {prefix}{error}', file=sys.stderr)
         return code
     except (KeyboardInterrupt, ExternalShutdownException):
+        handlers = _ignore_signals()
         return (interrupted(node) if interrupted is not None and node is not None else 0) or 0
     finally:
-        handlers = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+        handlers = handlers or _ignore_signals()
         try:
             if node is not None:
                 if finish is not None:
@@ -47,7 +49,13 @@ def run_node(prog: str, argv: list[str], make_node: Callable[[], Node], run: Cal
             rclpy.try_shutdown()
         finally:
             for sig, handler in handlers.items():
-                signal.signal(sig, handler)
+                if handler is not None:  # None: set outside Python (rclpy's own), which rclpy restores itself
+                    signal.signal(sig, handler)
+
+
+def _ignore_signals() -> dict:
+    """Ignore SIGINT and SIGTERM; returns the handlers they had."""
+    return {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 def spin_until(node: Node, done: Callable[[], bool], period: float = 0.1) -> None:
