@@ -1,12 +1,52 @@
 """The experiment grid on a real Ray: a tiny grid (one scenario, one encoder, two seeds) run as Ray tasks gives
-the same runs and the same evaluation table as the serial path, and a re-run reuses the finished cells."""
+the same runs and the same evaluation table as the serial path, a re-run reuses the finished cells, and the local
+Ray that `--ray auto` starts listens on loopback only."""
 import csv
 import json
+import os
+from pathlib import Path
 
 import pytest
 
 from uav_ipp_train.learning import experiments_cli as experiments
 from uav_ipp_train.learning.training import without_timings
+
+_LOOPBACK = {'0100007F',                                        # 127.0.0.1 in /proc/net/tcp
+             '00000000000000000000000001000000',                # ::1 in /proc/net/tcp6
+             '0000000000000000FFFF00000100007F'}                # ::ffff:127.0.0.1
+
+
+def _descendants(pid: int) -> set[int]:
+    parents = {}
+    for stat in Path('/proc').glob('[0-9]*/stat'):
+        try:
+            fields = stat.read_text().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def _listening_addresses(pids: set[int]) -> set[str]:
+    """The local addresses (hex, as /proc/net shows them) of the TCP sockets these processes listen on."""
+    inodes = set()
+    for pid in pids:
+        try:
+            links = [os.readlink(fd) for fd in Path(f'/proc/{pid}/fd').iterdir()]
+        except OSError:
+            continue
+        inodes |= {link[8:-1] for link in links if link.startswith('socket:[')}
+    addresses = set()
+    for table in ('/proc/net/tcp', '/proc/net/tcp6'):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[3] == '0A' and fields[9] in inodes:   # 0A = LISTEN
+                addresses.add(fields[1].split(':')[0])
+    return addresses
 
 
 @pytest.mark.slow
@@ -18,6 +58,8 @@ def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_p
         assert experiments.main(common + ['--out', str(tmp_path / 'serial')]) == 0
         assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto']) == 0
         assert ray.is_initialized()
+        listening = _listening_addresses(_descendants(os.getpid()))   # the GCS, raylet and workers of `auto`
+        assert listening and listening <= _LOOPBACK, listening
         runs = tmp_path / 'ray' / 'runs'
         stamps = {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')}
         assert len(stamps) == 2

@@ -43,14 +43,24 @@ def run_cell(cell: Cell) -> str:
     return str(train_run(cell.run_dir, cell.config, progress=False))
 
 
+# Ray turns a node address of 127.0.0.1 into the machine's routable one and its servers listen on every
+# interface. With its cluster mode off (the switch Ray keeps for laptops; read at import, and inherited by the
+# GCS, raylet and workers it starts) the node's address is loopback and every server binds to it alone.
+_RAY_CLUSTER_MODE = 'RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'
+
+
 def start_ray(address: str, num_cpus: int | None = None):
     """Connect to Ray: 'auto' = a local instance on loopback (this machine's CPUs), else a cluster's address."""
+    if address == 'auto':
+        os.environ[_RAY_CLUSTER_MODE] = '0'
     import ray
     if ray.is_initialized():
         return ray
     if address == 'auto':
-        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, _node_ip_address='127.0.0.1',
-                 log_to_driver=False, configure_logging=False)
+        from ray._private import ray_constants
+        ray_constants.ENABLE_RAY_CLUSTER = False   # where ray was imported before the switch was set
+        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
     else:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     return ray
