@@ -53,6 +53,7 @@ def start_ray(address: str, num_cpus: int | None = None):
     """Connect to Ray: 'auto' = a local instance on loopback (this machine's CPUs), else a cluster's address."""
     if address == 'auto':
         os.environ[_RAY_CLUSTER_MODE] = '0'
+        os.environ['RAY_USAGE_STATS_ENABLED'] = '0'   # Ray's own default for ray.init; said, not assumed
     import ray
     if ray.is_initialized():
         return ray
