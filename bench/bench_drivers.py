@@ -24,11 +24,12 @@ from benchlib import write_report  # noqa: E402
 
 from uav_ipp_sim.team_policies import make_team_policy  # noqa: E402
 from uav_ipp_train.bringup.launcher import default_mission_file, lease_ros_domain, prepare_mission  # noqa: E402
+from uav_ipp_train.bringup.loopback import loopback_env  # noqa: E402
 from uav_ipp_train.learning.evaluation import run_missions  # noqa: E402
 
 
 def run_mission(run_dir: pathlib.Path, seed: int, planner: str, rtf: float, domain_id: int) -> dict:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
+    env = loopback_env(domain_id)
     command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir), '--mode',
                'drivers', '--real-time-factor', str(rtf), '--planner', planner, '--set', f'seed={seed}',
                '--domain-id', str(domain_id)]

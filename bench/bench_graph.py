@@ -22,6 +22,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from benchlib import write_report  # noqa: E402
 
 from uav_ipp_train.bringup.launcher import lease_ros_domain  # noqa: E402
+from uav_ipp_train.bringup.loopback import loopback_env  # noqa: E402
 
 
 def agent_mission_cpu(run_dir: pathlib.Path) -> list[float]:
@@ -34,7 +35,7 @@ def agent_mission_cpu(run_dir: pathlib.Path) -> list[float]:
 
 
 def run_mission(run_dir: pathlib.Path, n_agents: int, seed: int, domain_id: int) -> dict:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain_id))
+    env = loopback_env(domain_id)
     command = [sys.executable, '-m', 'uav_ipp_train.bringup.mission_cli', '--run-dir', str(run_dir),
                '--planner', 'greedy', '--set', f'n_agents={n_agents}', '--set', f'seed={seed}',
                '--domain-id', str(domain_id)]

@@ -7,4 +7,8 @@ for dir in /opt/uav_ipp/ros2_ws/install/*/lib/*/; do PATH="$dir:$PATH"; done
 export PATH
 # env.sh keeps discovery on loopback; a mission across hosts sets ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=${UAV_IPP_DISCOVERY_RANGE:-LOCALHOST}
+# The loopback-only Fast DDS profile of env.sh would cut such a mission off the network.
+if [ "$ROS_AUTOMATIC_DISCOVERY_RANGE" != LOCALHOST ]; then
+  unset FASTRTPS_DEFAULT_PROFILES_FILE FASTDDS_DEFAULT_PROFILES_FILE
+fi
 exec "$@"

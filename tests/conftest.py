@@ -16,6 +16,10 @@ def _loopback_only():
     """Refuse to run if DDS discovery could leave the loopback interface."""
     if os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE') != 'LOCALHOST':
         pytest.exit('run the tests through `make test` (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unset)', 2)
+    from uav_ipp_train.bringup.loopback import LOOPBACK_PROFILE, OFF_HOST_VARIABLES, PROFILE_VARIABLES
+    for name in OFF_HOST_VARIABLES:   # the tests' own rclpy participants stay on loopback too
+        os.environ.pop(name, None)
+    os.environ.update({name: str(LOOPBACK_PROFILE) for name in PROFILE_VARIABLES})
 
 
 @pytest.fixture
@@ -42,6 +46,5 @@ def module_ros_env():
 
 
 def _child_env(domain: int) -> dict:
-    env = dict(os.environ)
-    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(domain), PYTHONUNBUFFERED='1')
-    return env
+    from uav_ipp_train.bringup.loopback import loopback_env
+    return loopback_env(domain, PYTHONUNBUFFERED='1')
