@@ -58,7 +58,7 @@ def test_ray_and_serial_grids_give_the_same_table_and_reuse_finished_cells(tmp_p
         assert experiments.main(common + ['--out', str(tmp_path / 'serial')]) == 0
         assert experiments.main(common + ['--out', str(tmp_path / 'ray'), '--ray', 'auto']) == 0
         assert ray.is_initialized()
-        listening = _listening_addresses(_descendants(os.getpid()))   # the GCS, raylet and workers of `auto`
+        listening = _listening_addresses(_descendants(os.getpid()) | {os.getpid()})   # driver, GCS, raylet, workers
         assert listening and listening <= _LOOPBACK, listening
         runs = tmp_path / 'ray' / 'runs'
         stamps = {p: p.stat().st_mtime_ns for p in runs.glob('*/checkpoint.pt')}

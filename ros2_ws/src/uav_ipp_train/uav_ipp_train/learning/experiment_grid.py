@@ -60,8 +60,8 @@ def start_ray(address: str, num_cpus: int | None = None):
     if address == 'auto':
         from ray._private import ray_constants
         ray_constants.ENABLE_RAY_CLUSTER = False   # where ray was imported before the switch was set
-        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+        ray.init(address='local', num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)   # 'local': never a cluster named by RAY_ADDRESS
     else:
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     return ray
