@@ -37,7 +37,6 @@ import time
 import traceback
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import OccupancyGrid, Path
 from rclpy.clock import Clock as RosClock
@@ -50,7 +49,7 @@ from . import qos
 from .atomic_files import atomic_write
 from .graph_watch import PublisherWatch
 from .mission import MissionConfigError
-from .node_process import run_node, spin_until
+from .node_process import ParameterRefused, parse_node_args, require_positive, run_node, spin_until
 from .onboard import PLANNER_NAMES, OnboardAgent, PolicyLoadError, make_decider
 from .packets import pack_patches
 from .rejections import COUNTERS, REJECTED_IMAGES, REJECTED_POSES, UNAUTHENTICATED, Rejected
@@ -129,6 +128,10 @@ class AgentNode(Node):
     def __init__(self):
         super().__init__('agent')
         p = declare_parameters(self, PARAMETERS)
+        require_positive(p, 'status_period', 'sim_timeout', 'lattice_tolerance')
+        require_positive(p, 'comms_wait_timeout', 'map_publish_period', zero=True)
+        if p['max_patches'] < 1:
+            raise ParameterRefused(f'max_patches is {p["max_patches"]}, it must be >= 1')
         try:
             self.mission = declare_mission(self)
         except MissionConfigError as error:
@@ -580,7 +583,7 @@ def main(args=None):
         prog='agent_node', description='On-board agent of one UAV (ROS 2 node). Run with '
         '--ros-args -r __ns:=/uavN -p uav_id:=N --params-file mission.yaml [-p planner:=greedy|lawnmower|random|coma '
         '-p policy_path:=...].')
-    parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    parse_node_args(parser, argv)
 
     def run(node: AgentNode):
         spin_until(node, lambda: node.exit_code is not None)

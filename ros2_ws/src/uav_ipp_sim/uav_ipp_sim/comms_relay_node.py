@@ -13,7 +13,9 @@ with sender_id 0xFFFF, no patches) on the same topic through the same writer, so
 delivery puts it after every forwarded packet of the round: the agent then knows it has all of them
 (uav_ipp_agent.onboard). Packets forwarded as raw CDR bytes, unchanged. Packets for a closed round
 (late), from a UAV that is not live, or whose sender_id does not match their topic are dropped and
-counted. Counters and packet sizes are written to record_path (JSON) when the mission ends.
+counted. A mission state for another team size or naming UAVs outside it (`rejected_states`) and true
+poses that are not one finite position per UAV (`rejected_poses`) are ignored, logged and counted.
+Counters and packet sizes are written to record_path (JSON) when the mission ends.
 
 With `mode:=drivers` (the sim in drivers mode, where UAVs are at different steps at any moment) there
 are no rounds and no markers: every packet is forwarded as it arrives, to the live teammates in range of
@@ -32,7 +34,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseArray
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
@@ -44,7 +45,7 @@ from uav_ipp_agent import qos
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
-from uav_ipp_agent.node_process import run_node, spin_until
+from uav_ipp_agent.node_process import parse_node_args, require_positive, run_node, spin_until
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
 from uav_ipp_agent.team_auth import TeamKeyError, node_team_auth
 
@@ -83,11 +84,13 @@ class CommsRelayNode(Node):
     def __init__(self):
         super().__init__('comms_relay')
         p = declare_parameters(self, PARAMETERS)
+        require_positive(p, 'round_timeout', 'sim_timeout')
+        require_positive(p, 'latency', zero=True)
         self.mission = declare_mission(self)
         self.drop_probability = float(p['drop_probability'])
         if not 0.0 <= self.drop_probability <= 1.0:
             raise MissionConfigError(f'drop_probability: {self.drop_probability} is not in [0, 1]')
-        self.latency = max(float(p['latency']), 0.0)
+        self.latency = float(p['latency'])
         self.round_timeout = float(p['round_timeout'])
         self.record_path = p['record_path']
         self.mode = p['mode']
@@ -109,7 +112,7 @@ class CommsRelayNode(Node):
         self._order = 0
         self.counts = {'received': 0, 'forwarded': 0, 'markers': 0, 'out_of_range': 0, 'dropped': 0,
                        'late': 0, 'not_live': 0, 'spoofed': 0, 'malformed': 0, 'unauthenticated': 0, 'rounds': 0,
-                       'rounds_timed_out': 0}
+                       'rounds_timed_out': 0, 'rejected_states': 0, 'rejected_poses': 0}
         try:
             self.auth = node_team_auth(p['team_key_file'], self.get_logger(),
                                        'the relay forwards forged packets and obeys forged mission state')
@@ -132,17 +135,32 @@ class CommsRelayNode(Node):
                                f'latency {self.latency:g} s')
 
     # ---- inputs ---------------------------------------------------------------------------------
+    def _rejected(self, counter: str, text: str):
+        """Count a dropped input; log the first ten, then every hundredth."""
+        self.counts[counter] += 1
+        if self.counts[counter] <= 10 or self.counts[counter] % 100 == 0:
+            self.get_logger().warning(f'{text}: dropped ({self.counts[counter]} {counter} so far)')
+
     def _authentic(self, topic: str, msg) -> bool:
         problem = self.auth.problem(msg)
         if problem:
-            self.counts['unauthenticated'] += 1
-            if self.counts['unauthenticated'] <= 10 or self.counts['unauthenticated'] % 100 == 0:
-                self.get_logger().warning(f'{topic}: {problem}: dropped ({self.counts["unauthenticated"]} so far)')
+            self._rejected('unauthenticated', f'{topic}: {problem}')
         return not problem
+
+    def _state_problem(self, msg: MissionState) -> str:
+        """Why the relay cannot follow a mission state ('' when it can)."""
+        n = self.mission.n_agents
+        if msg.n_agents != n:
+            return f'n_agents {msg.n_agents} is not the mission\'s {n}'
+        outside = sorted({int(i) for i in (*msg.live_agents, *msg.failed_agents) if i >= n})
+        return f'UAVs {outside} are not in 0 .. {n - 1}' if outside else ''
 
     def on_state(self, msg: MissionState):
         if not self._authentic('/mission/state', msg):
             return
+        problem = self._state_problem(msg)
+        if problem:
+            return self._rejected('rejected_states', f'/mission/state: {problem}')
         self.latest_state = msg
         self._last_sim_wall = time.monotonic()
         if msg.phase in (MissionState.PHASE_FINISHED, MissionState.PHASE_ABORTED):
@@ -159,6 +177,10 @@ class CommsRelayNode(Node):
 
     def on_poses(self, msg: PoseArray):
         positions = np.array([position_of(p) for p in msg.poses], dtype=np.float64).reshape(-1, 3)
+        n = self.mission.n_agents
+        if positions.shape[0] != n or not np.isfinite(positions).all():  # keep the last good poses instead
+            problem = f'{positions.shape[0]} poses for {n} UAVs' if positions.shape[0] != n else 'a pose is not finite'
+            return self._rejected('rejected_poses', f'/ground_truth/poses: {problem}')
         self.latest_poses = positions
         if self.mode == 'drivers':
             return
@@ -344,7 +366,7 @@ def main(args=None):
     parser = argparse.ArgumentParser(prog='comms_relay', description='Simulated radio between the UAVs (ROS 2 '
                                      'node). Run with --ros-args --params-file mission.yaml '
                                      '[-p drop_probability:=0.3 -p latency:=0.05].')
-    parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    parse_node_args(parser, argv)
 
     def run(node: CommsRelayNode):
         spin_until(node, lambda: node.exit_code is not None)

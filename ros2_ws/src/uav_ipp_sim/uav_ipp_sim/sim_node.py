@@ -64,7 +64,14 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.lattice import HOLD
 from uav_ipp_agent.mission import MissionConfigError
-from uav_ipp_agent.node_process import run_node, spin_for, spin_until
+from uav_ipp_agent.node_process import (
+    ParameterRefused,
+    parse_node_args,
+    require_positive,
+    run_node,
+    spin_for,
+    spin_until,
+)
 from uav_ipp_agent.ros_messages import (
     camera_info_msg,
     declare_mission,
@@ -141,9 +148,12 @@ def transform(parent: str, child: str, stamp, translation, rotation=(0.0, 0.0, 0
 class SimNodeBase(Node):
     """What both modes share: parameters, truth topics, per-UAV publishers, agent readiness, start-up."""
 
+    POSITIVE = ('startup_timeout',)   # the parameters of the mode that must be finite and > 0
+
     def __init__(self):
         super().__init__('sim')
         self.p = p = declare_parameters(self, PARAMETERS)
+        require_positive(p, *self.POSITIVE)
         self.mission = declare_mission(self)
         self.goal_timeout = float(p['goal_timeout'])
         self.startup_timeout = float(p['startup_timeout'])
@@ -286,12 +296,19 @@ class SimNodeBase(Node):
 class SimNode(SimNodeBase):
     """The lock-step mission simulator (module doc)."""
 
+    POSITIVE = SimNodeBase.POSITIVE + ('goal_timeout', 'goal_grace', 'resend_period', 'step_duration')
+
     def __init__(self):
         super().__init__()
         p = self.p
+        require_positive(p, 'min_step_period', zero=True)
         self.goal_grace = float(p['goal_grace'])
         self.resend_period = float(p['resend_period'])
-        self.step_ns = int(round(float(p['step_duration']) * 1e9))
+        step_duration = float(p['step_duration'])
+        if not 1e-9 <= step_duration < 2 ** 31 / self.mission.budget:  # every step's stamp must be a ROS time
+            raise ParameterRefused(f'step_duration is {step_duration:g} s: a step must last 1 ns or more, '
+                                   f'the {self.mission.budget} steps less than 2^31 s')
+        self.step_ns = int(round(step_duration * 1e9))
         self.min_step_period = float(p['min_step_period'])
         self.advance_at = None          # monotonic time of a step held back by min_step_period
         self.world = World(self.mission)
@@ -524,6 +541,8 @@ class SimNode(SimNodeBase):
 class DriversSimNode(SimNodeBase):
     """The drivers-mode simulator (module doc): streams on its own clock, flight under kinematic limits."""
 
+    POSITIVE = SimNodeBase.POSITIVE + ('max_goal_age', 'agent_timeout', 'mission_timeout')
+
     def __init__(self):
         super().__init__()
         p = self.p
@@ -700,11 +719,13 @@ def main(args=None):
     parser = argparse.ArgumentParser(prog='sim_node', description='Mission simulator (ROS 2 node), lock-step or '
                                      'like real drivers. Run with --ros-args --params-file mission.yaml '
                                      '[-p mode:=drivers -p real_time_factor:=4.0 -p goal_timeout:=5.0 ...].')
-    parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-    mode = requested_mode(argv)
-    if mode not in MODES:
-        print(f'sim_node: mode {mode!r} is not one of {", ".join(MODES)}', file=sys.stderr)
-        return 2
+    parse_node_args(parser, argv)
+
+    def make_node() -> SimNodeBase:
+        mode = requested_mode(argv)
+        if mode not in MODES:
+            raise ParameterRefused(f'mode {mode!r} is not one of {", ".join(MODES)}')
+        return DriversSimNode() if mode == 'drivers' else SimNode()
 
     def run(node: SimNodeBase):
         spin_until(node, lambda: node.phase in (FINISHED, ABORTED))
@@ -716,7 +737,7 @@ def main(args=None):
             node.write_record()  # keep what was simulated so far
         return 1
 
-    return run_node('sim_node', argv, DriversSimNode if mode == 'drivers' else SimNode, run,
+    return run_node('sim_node', argv, make_node, run,
                     refusals={MissionConfigError: (2, 'invalid mission: ')}, interrupted=interrupted)
 
 
