@@ -30,8 +30,9 @@ two agree to float32 rounding on every input kind.
 Artifact (`save_policy` / `ActorPolicy.load`): one ``.pt`` file holding only tensors and plain Python
 values, loaded with ``torch.load(weights_only=True)`` (no pickled code runs); it records the network
 architecture and input spec, a SHA-256 of the weights, and the encoder kind with the SHA-256 of the
-encoder artifact it was trained with (kept next to it as ``<stem>.encoder.npz``). Anything corrupted,
-truncated or mismatching raises `PolicyArtifactError` saying what is wrong.
+encoder artifact it was trained with (kept next to it as ``<stem>.encoder.npz``; replacing the pair is
+crash-safe, see `save_policy`). Anything corrupted, truncated or mismatching raises `PolicyArtifactError`
+saying what is wrong.
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from . import actor_inference
-from .atomic_files import atomic_write
+from .atomic_files import atomic_write, file_sha256, finish_companion, resolve_companion, stage_companion
 from .encoders import MapEncoder, ParameterSnapshot, channels_last_rows, conv_layout, library_versions, load_encoder
 from .features import ACTOR_PLANES, LOOKAHEAD_PLANES, MAP_PLANES
 from .lattice import N_ACTIONS
@@ -405,13 +406,19 @@ class ActorPolicy:
         if spec.encoder_kind != 'none':
             recorded = artifact['encoder']
             encoder_file = Path(encoder_path) if encoder_path is not None else path.parent / recorded['file']
-            if not encoder_file.is_file():
+            # the file beside the policy, or the new encoder of a save interrupted after its commit (save_policy)
+            found = resolve_companion(encoder_file, recorded['sha256']) if encoder_path is None else None
+            if found is not None:
+                encoder_file = found
+            elif not encoder_file.is_file():
                 raise PolicyArtifactError(f'policy artifact {path} needs its {spec.encoder_kind!r} encoder artifact '
                                           f'{encoder_file}, which does not exist')
-            digest = file_sha256(encoder_file)
-            if digest != recorded['sha256']:
-                raise PolicyArtifactError(f'encoder artifact {encoder_file} is not the one policy {path} was trained '
-                                          f'with (sha256 {digest[:12]}..., expected {recorded["sha256"][:12]}...)')
+            else:
+                digest = file_sha256(encoder_file)
+                if digest != recorded['sha256']:
+                    raise PolicyArtifactError(f'encoder artifact {encoder_file} is not the one policy {path} was '
+                                              f'trained with (sha256 {digest[:12]}..., expected '
+                                              f'{recorded["sha256"][:12]}...)')
             try:
                 encoder = load_encoder(encoder_file, expected_kind=spec.encoder_kind)
             except ValueError as error:
@@ -425,15 +432,6 @@ class ActorPolicy:
 
 
 # ---- artifact ---------------------------------------------------------------------------------------
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """SHA-256 hex digest of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for block in iter(lambda: f.read(1 << 20), b''):
-            digest.update(block)
-    return digest.hexdigest()
-
 
 def state_dict_sha256(state_dict: Mapping[str, torch.Tensor]) -> str:
     """SHA-256 over the names, dtypes, shapes and bytes of a state dict's tensors."""
@@ -455,20 +453,23 @@ def save_policy(path: str | os.PathLike, network: ActorNetwork, encoder_path: st
                 info: Mapping[str, Any] | None = None) -> Path:
     """Write an actor artifact atomically; a learned encoder's artifact is copied next to it.
 
+    Replacing a policy and its encoder is crash-safe as a pair (atomic_files' module doc): the new encoder
+    waits in a pending file, the policy (which records the encoder's SHA-256) is replaced atomically, then
+    the pending file is renamed onto ``<stem>.encoder.npz``; `ActorPolicy.load` completes that last rename
+    when a crash interrupted it. So a crash leaves the old pair or the new one, and either loads.
+
     ``info`` (training config, cycle, evaluation scores, ...) must hold plain Python values only."""
     path = Path(path)
     spec = network.spec
     encoder_record: dict[str, Any] = {'kind': spec.encoder_kind}
+    staged = None
     if spec.encoder_kind != 'none':
         if encoder_path is None:
             raise ValueError(f'a {spec.encoder_kind!r} policy needs its encoder artifact (encoder_path)')
-        source, target = Path(encoder_path), encoder_file_for(path)
-        data = source.read_bytes()
-        if not (target.exists() and target.resolve() == source.resolve()):
-            with atomic_write(target) as f:
-                f.write(data)
-        encoder_record.update(file=target.name, sha256=hashlib.sha256(data).hexdigest(),
-                              output_shape=list(spec.encoder_output_shape))
+        target = encoder_file_for(path)
+        sha256, pending = stage_companion(target, Path(encoder_path).read_bytes())   # the old pair stays whole
+        staged = (target, sha256, pending)
+        encoder_record.update(file=target.name, sha256=sha256, output_shape=list(spec.encoder_output_shape))
     state_dict = {k: v.detach().cpu().clone() for k, v in network.state_dict().items()}
     artifact = {'format': POLICY_FORMAT, 'format_version': POLICY_FORMAT_VERSION,
                 'input': plain_values(dataclasses.asdict(spec)),
@@ -477,8 +478,10 @@ def save_policy(path: str | os.PathLike, network: ActorNetwork, encoder_path: st
                 'library_versions': plain_values(library_versions()), 'info': plain_values(dict(info or {}))}
     buffer = io.BytesIO()
     torch.save(artifact, buffer)
-    with atomic_write(path) as f:
+    with atomic_write(path) as f:          # the commit: from here on the policy names the new encoder
         f.write(buffer.getvalue())
+    if staged is not None:
+        finish_companion(*staged)
     return path
 
 

@@ -130,8 +130,11 @@ def key_file_is_private(path: str) -> bool:
 
 
 def create_key_file(path: str) -> str:
-    """Write a fresh random 32-byte key (64 hex characters) to `path`, readable by the owner only."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    """Write a fresh random 32-byte key (64 hex characters) to a new file `path`, readable by the owner only.
+
+    FileExistsError when `path` exists: a key file is never replaced (an earlier run's key is what its
+    recorded messages' tags are checked with)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     with os.fdopen(fd, 'w', encoding='ascii') as f:
         f.write(secrets.token_hex(32) + '\n')
     os.chmod(path, 0o600)

@@ -2,10 +2,10 @@
 
 The graph (`mission_graph`, also what launch/mission.launch.py of this package expresses for full
 ROS installs): sim_node, comms_relay, and one agent_node per UAV in namespace /uavN, all reading the
-same mission YAML (`--params-file`) plus their node parameters. Every process runs with
-ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and the run's ROS_DOMAIN_ID. The launcher waits for the sim
-to end the mission, stops every process (SIGINT, then SIGTERM, then SIGKILL as a last resort), and
-writes a run folder:
+same mission YAML (`--params-file`) plus their node parameters. Every process runs on loopback
+(`loopback.loopback_env`: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, the loopback Fast DDS profile) and the run's
+ROS_DOMAIN_ID. The launcher waits for the sim to end the mission, stops every process (SIGINT, then SIGTERM,
+then SIGKILL as a last resort), and writes a run folder:
 
   mission.yaml          the mission every node used (the input with --set overrides applied)
   logs/<process>.log    each process's output
@@ -16,7 +16,9 @@ writes a run folder:
   metrics.json, report.png   (uav_ipp_train.bringup.mission_report; skipped with --no-report)
   bag/                  with --record: a rosbag2 (mcap) of the mission topics (the `record` node)
 
-Exit code 0 when the mission finished, 1 when it was aborted or timed out, 2 on a usage error.
+Exit code 0 when the mission finished, 1 when it was aborted or timed out, 2 on a usage error. A run folder
+holds one mission: `mission` refuses an existing --run-dir that is not empty (exit 2, before any process
+starts), and `MissionLauncher.start` refuses a folder that already holds logs, a bag or records.
 """
 from __future__ import annotations
 
@@ -40,6 +42,7 @@ from ament_index_python.packages import get_package_prefix, get_package_share_di
 from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.mission import MissionConfig, MissionConfigError, apply_overrides, load_mission
 from uav_ipp_agent.team_auth import TeamKeyError, create_key_file, load_key
+from uav_ipp_train.bringup.loopback import loopback_env
 
 DOMAIN_LEASE_DIR = pathlib.Path(tempfile.gettempdir()) / 'uav-ipp-ros-domains'
 
@@ -172,7 +175,12 @@ def team_key(requested: str, folder: str) -> str:
             raise MissionConfigError(str(error)) from None
         return os.path.abspath(requested)
     os.makedirs(folder, exist_ok=True)
-    return create_key_file(os.path.join(folder, 'team.key'))
+    path = os.path.join(folder, 'team.key')
+    try:
+        return create_key_file(path)
+    except FileExistsError:   # an earlier run's key (what its bag's tags are checked with): never replaced
+        raise MissionConfigError(f'{path} already exists (an earlier run\'s team key): use a new folder, or '
+                                 f'pass it explicitly to reuse it') from None
 
 
 def launch_argument_defaults() -> dict[str, str]:
@@ -300,20 +308,24 @@ class MissionLauncher:
         self._logs = []
 
     def env(self) -> dict:
-        env = dict(os.environ)
-        env.update(ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', ROS_DOMAIN_ID=str(self.domain_id),
-                   PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
-        return env
+        return loopback_env(self.domain_id, PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
 
     def _spawn(self, label: str, command: list[str]):
-        log = open(self.run_dir / 'logs' / f'{label}.log', 'w')
+        log = open(self.run_dir / 'logs' / f'{label}.log', 'x')   # 'x': never truncate an earlier run's log
         self._logs.append(log)
         self.commands[label] = command
         self.processes[label] = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=self.env(),
                                                  stdin=subprocess.DEVNULL, start_new_session=True)
 
     def start(self):
-        (self.run_dir / 'logs').mkdir(parents=True, exist_ok=True)
+        """Spawn every process; MissionConfigError, before any starts, when the run folder already holds an
+        earlier run's logs/, bag/ or records (a run folder holds one mission: `mission` refuses a used one)."""
+        taken = [name for name in ('logs', 'bag', 'processes.json', 'mission_record.npz', 'agents', 'comms.json')
+                 if (self.run_dir / name).exists()]
+        if taken:
+            raise MissionConfigError(f'run folder {self.run_dir} already holds an earlier run\'s {", ".join(taken)}: '
+                                     'name a new folder')
+        (self.run_dir / 'logs').mkdir(parents=True)
         self.times['spawn'] = time.time()
         if self.record:
             recorder = executable_path('uav_ipp_train', 'record')

@@ -28,15 +28,48 @@ from uav_ipp_train.bringup.launcher import (
 )
 
 
-def _run_dir(args, config: MissionConfig) -> pathlib.Path:
+def _run_dir_problem(run_dir: str) -> str:
+    """'' when `run_dir` ('' = a fresh one under --runs-dir) may take this run's records; else why not.
+
+    A run folder holds one mission's records (launcher.py's module doc): an existing folder that is not empty
+    is refused, as `ros2 bag record -o` refuses an existing bag folder, so no earlier run is overwritten."""
+    if not run_dir:
+        return ''
+    path = pathlib.Path(run_dir)
+    try:
+        if not path.exists():
+            return ''
+        if not path.is_dir():
+            return f'--run-dir {path} exists and is not a folder'
+        if any(path.iterdir()):
+            return (f'--run-dir {path} already exists and is not empty (an earlier run\'s records?): name a new '
+                    'folder, or leave --run-dir out for a fresh one under --runs-dir')
+    except OSError as error:
+        return f'--run-dir {path}: {error}'
+    return ''
+
+
+def _claim_run_dir(args, config: MissionConfig) -> pathlib.Path:
+    """Create the run folder and claim it by creating its mission.yaml exclusively, so two runs started at
+    once never share a folder; MissionConfigError when the folder is taken after all (main checked it)."""
     if args.run_dir:
-        return pathlib.Path(args.run_dir)
-    name = f'{time.strftime("%Y%m%d-%H%M%S")}-seed{config.seed}-{args.planner}'
-    path = pathlib.Path(args.runs_dir) / name
-    k = 1
-    while path.exists():
-        path = pathlib.Path(args.runs_dir) / f'{name}-{k}'
-        k += 1
+        path = pathlib.Path(args.run_dir).resolve()
+        path.mkdir(parents=True, exist_ok=True)
+    else:
+        name = f'{time.strftime("%Y%m%d-%H%M%S")}-seed{config.seed}-{args.planner}'
+        pathlib.Path(args.runs_dir).mkdir(parents=True, exist_ok=True)
+        k = 0
+        while True:
+            path = (pathlib.Path(args.runs_dir) / (f'{name}-{k}' if k else name)).resolve()
+            try:
+                path.mkdir()
+                break
+            except FileExistsError:
+                k += 1
+    try:
+        os.close(os.open(path / 'mission.yaml', os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+    except FileExistsError:
+        raise MissionConfigError(f'run folder {path} was taken by another run: name a new folder') from None
     return path
 
 
@@ -74,7 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help='sim: wall s a step lasts at least (e.g. 1.0 to follow the mission live)')
     parser.add_argument('--timeout', type=float, default=600.0, help='s before the whole mission is given up')
     parser.add_argument('--runs-dir', default='runs', help='parent of the run folder (default: runs/)')
-    parser.add_argument('--run-dir', default='', help='exact run folder (default: runs/<time>-seed<k>-<planner>)')
+    parser.add_argument('--run-dir', default='',
+                        help='exact run folder, new or empty: an earlier run\'s folder is refused (exit 2) '
+                             '(default: a fresh runs/<time>-seed<k>-<planner>)')
     parser.add_argument('--domain-id', type=int, default=None,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free one leased for the run)')
     parser.add_argument('--mode', choices=('lockstep', 'drivers'), default=GraphOptions.mode,
@@ -98,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        problem = _run_dir_problem(args.run_dir)   # before anything starts: an earlier run's records stay
+        if problem:
+            raise MissionConfigError(problem)
         mission_file = args.mission or default_mission_file()
         config, ros_parameters = prepare_mission(mission_file, args.set)
         if not args.round_timeout < args.comms_wait_timeout < args.goal_timeout:
@@ -139,14 +177,13 @@ def graph_options(args, output_dir: str) -> GraphOptions:
 
 
 def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> int:
-    run_dir = _run_dir(args, config).resolve()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    run_mission_file = run_dir / 'mission.yaml'
-    with atomic_write(run_mission_file, 'w') as f:
-        yaml.safe_dump(ros_parameters, f, sort_keys=False)
     try:
+        run_dir = _claim_run_dir(args, config)
+        run_mission_file = run_dir / 'mission.yaml'
+        with atomic_write(run_mission_file, 'w') as f:
+            yaml.safe_dump(ros_parameters, f, sort_keys=False)
         key_file = team_key(args.team_key, str(run_dir))
-    except MissionConfigError as error:
+    except (MissionConfigError, OSError) as error:
         print(f'mission: {error}', file=sys.stderr)
         return 2
     options = dataclasses.replace(graph_options(args, str(run_dir)), team_key_file=key_file)
@@ -158,6 +195,9 @@ def _run(args, config: MissionConfig, ros_parameters: dict, domain_id: int) -> i
     try:
         launcher.start()
         code = launcher.wait(args.timeout)
+    except MissionConfigError as error:  # the run folder holds an earlier run's logs or bag: nothing started
+        print(f'mission: {error}', file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print('mission: interrupted, stopping the graph', file=sys.stderr)
     finally:

@@ -9,8 +9,18 @@
 2. Every `--every` finished missions it runs a round of COMA updates (`learning.offline.offline_updates`,
    the same path as `train_offline`): the actor starts from the last exported one (first round: `--init-policy`)
    and the critic from the last round's critic artifact (first round: `--init-critic`, else fresh), then
-   it exports the actor to `--policy-out` (and the critic beside it, `<policy-out>.critic.pt`). Agents load
-   it with `-p policy_path:=...` (`mission --policy`); restart them to fly it.
+   it exports the actor to `--policy-out` (and the critic beside it, `<policy-out>.critic.pt`; the rounds'
+   history in `<policy-out>.rounds.json`). Agents load it with `-p policy_path:=...` (`mission --policy`);
+   restart them to fly it.
+   Crash safety (`export_round`): the exported policy is the commit record of a round. It names its critic by
+   SHA-256 and carries the round's number, origin and statistics; the new critic waits in a pending file
+   until the policy is replaced atomically, then takes its place (atomic_files' module doc; the policy's
+   encoder likewise, `save_policy`). A crash leaves the previous round's pair or the new one, never a mix.
+   Restart (`load_trainer_state`): a trainer started with a `--policy-out` that holds a trainer export resumes
+   from it: its actor, its critic, its round count and history (a history entry lost to a crash is rebuilt
+   from the policy). Nothing learned is overwritten with a fresh start. It refuses (exit 2, before joining
+   the graph) a `--policy-out` that is not a trainer export, companions without their policy, a critic that
+   is not the export's, and an `--init-policy` / `--init-critic` other than the ones the export started from.
 3. On-policy restriction (learning/offline.py): a round learns only from the episodes finished since the
    previous export, i.e. flown by the policy it updates once the agents were restarted on it. Episodes of
    other policies stay in the dataset for `train_offline`, but the trainer does not learn from them.
@@ -26,8 +36,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
+from dataclasses import dataclass, field
+from pathlib import Path
 
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
@@ -37,7 +50,7 @@ from uav_ipp_msgs.msg import CommsPacket, MissionState
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, save_policy
-from uav_ipp_agent.atomic_files import atomic_write
+from uav_ipp_agent.atomic_files import atomic_write, companion_pending, file_sha256, finish_companion, resolve_companion
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_agent.node_process import run_node, spin
 from uav_ipp_agent.onboard import DEFAULT_POLICY
@@ -48,24 +61,139 @@ from uav_ipp_train.learning.offline import CriticArtifactError, offline_updates,
 FINISH_GRACE_S = 1.0   # s after a mission's end state before its episode is rebuilt
 
 
+class TrainerStateError(ValueError):
+    """What --policy-out holds cannot be resumed, or a fresh start would overwrite it (module doc, Restart)."""
+
+
+def critic_file(policy_out) -> Path:
+    return Path(f'{policy_out}.critic.pt')
+
+
+def rounds_file(policy_out) -> Path:
+    return Path(f'{policy_out}.rounds.json')
+
+
+def _same_file(a, b) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+@dataclass
+class TrainerState:
+    """What the next round continues from: the actor, its source, the critic, the rounds done."""
+    policy: ActorPolicy
+    source: str
+    critic_path: str | None
+    origin: dict                      # {'policy': ..., 'critic': ...} the first round started from
+    rounds: int = 0
+    history: list = field(default_factory=list)
+    notes: list = field(default_factory=list)   # what the node logs at startup
+
+    @property
+    def resumed(self) -> bool:
+        return self.rounds > 0
+
+
+def load_trainer_state(args) -> TrainerState:
+    """A fresh state from --init-policy / --init-critic, or the state of the trainer export in --policy-out
+    (module doc, Restart); TrainerStateError (or PolicyArtifactError) saying what stands in the way."""
+    out, critic, history_file = Path(args.policy_out), critic_file(args.policy_out), rounds_file(args.policy_out)
+    if not out.exists():
+        orphans = [str(p) for p in (critic, history_file) if p.exists()]
+        if orphans:
+            raise TrainerStateError(f'{", ".join(orphans)} exist(s) without the policy {out} they belong to; a fresh '
+                                    'start would overwrite them: move them away or pick another --policy-out')
+        init = args.init_policy or str(DEFAULT_POLICY)
+        origin = {'policy': os.path.abspath(init), 'critic': os.path.abspath(args.init_critic) if args.init_critic
+                  else ''}
+        return TrainerState(ActorPolicy.load(init), init, args.init_critic or None, origin)
+    policy = ActorPolicy.load(out)
+    record = (policy.info or {}).get('trainer')
+    if not isinstance(record, dict) or not isinstance(record.get('round'), int) or record['round'] < 1:
+        raise TrainerStateError(f'--policy-out {out} exists and is not a trainer export; the first round would '
+                                'overwrite it: pass it as --init-policy and pick a new --policy-out')
+    rounds = record['round']
+    origin, notes = record.get('origin'), []
+    for flag, given, own in (('--init-policy', args.init_policy, out), ('--init-critic', args.init_critic, critic)):
+        if not given or _same_file(given, own):
+            continue
+        key = flag[len('--init-'):]
+        if origin is None:
+            notes.append(f'{flag} {given} is not used: resuming {out}, whose origin is not recorded')
+        elif not (origin.get(key) and _same_file(given, origin[key])):
+            raise TrainerStateError(f'--policy-out {out} holds round {rounds} of a training that started from '
+                                    f'{key} {origin.get(key) or "(none)"}, not {flag} {given}: leave {flag} out to '
+                                    'resume it, or pick another --policy-out to start afresh')
+    if 'critic_sha256' in record:
+        found = resolve_companion(critic, record['critic_sha256'])
+        if found is None:
+            raise TrainerStateError(f'the critic beside {out} ({critic}) is missing or is not the one round {rounds} '
+                                    'exported: the pair cannot be resumed; move them away or pick another '
+                                    '--policy-out')
+    elif critic.is_file():
+        found = critic
+        notes.append(f'{critic} carries no checksum (an older trainer\'s export): taken as round {rounds}\'s critic')
+    else:
+        raise TrainerStateError(f'the critic of {out} ({critic}) is missing: the export cannot be resumed')
+    history = []
+    if history_file.is_file():
+        try:
+            history = json.loads(history_file.read_text())
+        except (OSError, ValueError) as error:
+            raise TrainerStateError(f'{history_file} is not a rounds history ({error}): move it away') from None
+        if not (isinstance(history, list) and all(isinstance(e, dict) and isinstance(e.get('round'), int)
+                                                  for e in history)):
+            raise TrainerStateError(f'{history_file} is not a rounds history (a list of rounds): move it away')
+        history = [e for e in history if e['round'] <= rounds]
+    if not any(e['round'] == rounds for e in history) and 'stats' in record:  # lost after the commit: rebuilt
+        history.append({'round': rounds, 'episodes': record.get('episodes'), 'policy': str(out), 'critic': str(critic),
+                        **record['stats']})
+        notes.append(f'round {rounds}\'s history entry rebuilt from {out}')
+    return TrainerState(policy, str(out), str(found), origin or {}, rounds, history, notes)
+
+
+def export_round(policy_out, result, encoder_path, info: dict) -> tuple[Path, str]:
+    """Export a round's actor and critic as one crash-safe pair (module doc): ``(policy path, critic path)``.
+
+    `info` is the policy's info; its ``trainer`` record gets the critic's SHA-256."""
+    critic = critic_file(policy_out)
+    staging = critic.with_name(f'.{critic.name}.staging')
+    spec = result.learner.actor.spec
+    save_critic(staging, result.learner.critic, result.n_agents, spec.n_actions, spec.grid_shape)
+    sha256 = file_sha256(staging)
+    pending = companion_pending(critic, sha256)
+    os.replace(staging, pending)                       # the previous round's critic stays in place
+    info['trainer']['critic_sha256'] = sha256
+    path = save_policy(policy_out, result.learner.actor, encoder_path, info)   # the commit
+    finish_companion(critic, sha256, pending)
+    return path, str(critic)
+
+
 class TrainerNode(Node):
     """Topics in, episodes and exported policies out (module doc)."""
 
-    def __init__(self, args):
+    def __init__(self, args, state: TrainerState | None = None):
         super().__init__('trainer')
         self.args = args
         self.config = load_mission(args.mission)
-        self.policy = ActorPolicy.load(args.init_policy)
-        self.policy_source = args.init_policy
-        self.critic_path = args.init_critic or None
+        state = state if state is not None else load_trainer_state(args)
+        self.policy = state.policy
+        self.policy_source = state.source
+        self.critic_path = state.critic_path
+        self.origin = state.origin
         write_dataset_info(args.output)
         self.assembler = EpisodeAssembler(run='trainer', source='live_trainer')
         self.inputs = MissionInputs(self.config.n_agents)
         self.mission_phase = None
         self.fresh: list = []            # complete episodes since the last export (on-policy data)
-        self.missions = self.rounds = 0
+        self.missions = 0
+        self.rounds = state.rounds
         self.written: list[str] = []
-        self.history: list[dict] = []
+        self.history: list[dict] = state.history
+        for note in state.notes:
+            self.get_logger().warning(note)
+        if state.resumed:
+            self.get_logger().info(f'resuming {args.policy_out} after round {state.rounds} (critic '
+                                   f'{state.critic_path}); the next round is {state.rounds + 1}')
         n = self.config.n_agents
         for i in range(n):
             # deep queues: the rebuild needs every step's image, pose, goal and packets, and a round of
@@ -85,7 +213,7 @@ class TrainerNode(Node):
         self.create_timer(0.2, self._announce)
         self._finish_due: tuple[float, int] | None = None   # (monotonic time, seed) of a pending rebuild
         self.create_timer(0.2, self._finish_when_due)
-        self.get_logger().info(f'training {args.init_policy} ({self.policy.spec.encoder_kind} encoder) from the '
+        self.get_logger().info(f'training {self.policy_source} ({self.policy.spec.encoder_kind} encoder) from the '
                                f'graph of {n} UAVs: episodes -> {args.output}, a round every {args.every} '
                                f'mission(s) -> {args.policy_out}')
 
@@ -154,14 +282,12 @@ class TrainerNode(Node):
         except (ValueError, CriticArtifactError) as error:
             self.get_logger().error(f'round {self.rounds}: cannot learn: {error}')
             return
+        last = result.stats[-1]
         info = {'trainer': {'round': self.rounds, 'episodes': result.episodes, 'updates': self.args.updates,
                             'init_policy': self.policy_source, 'init_critic': self.critic_path or '',
+                            'origin': self.origin, 'stats': {k: float(v) for k, v in last.items()},
                             'on_policy': 'episodes finished since the previous export'}}
-        path = save_policy(self.args.policy_out, result.learner.actor, self.policy.encoder_path, info)
-        critic_path = str(path) + '.critic.pt'
-        spec = self.policy.spec
-        save_critic(critic_path, result.learner.critic, result.n_agents, spec.n_actions, spec.grid_shape)
-        last = result.stats[-1]
+        path, critic_path = export_round(self.args.policy_out, result, self.policy.encoder_path, info)
         self.history.append({'round': self.rounds, 'episodes': result.episodes, 'policy': str(path),
                              'critic': critic_path, **{k: float(v) for k, v in last.items()}})
         with atomic_write(str(path) + '.rounds.json', 'w') as f:
@@ -178,10 +304,14 @@ class TrainerNode(Node):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='trainer', description=__doc__.splitlines()[0])
     parser.add_argument('-o', '--output', default='datasets/live', help='episode dataset folder')
-    parser.add_argument('--policy-out', required=True, help='policy artifact each round exports (.pt)')
+    parser.add_argument('--policy-out', required=True,
+                        help='policy artifact each round exports (.pt); an earlier trainer export there is resumed')
     parser.add_argument('--mission', help='the mission YAML the graph flies (default: the shipped one)')
-    parser.add_argument('--init-policy', default=str(DEFAULT_POLICY), help='actor to start from (default: shipped)')
-    parser.add_argument('--init-critic', default='', help='critic to warm-start from (a previous <policy>.critic.pt)')
+    parser.add_argument('--init-policy', default='',
+                        help='actor the first round starts from (default: shipped; not used when resuming)')
+    parser.add_argument('--init-critic', default='',
+                        help='critic the first round warm-starts from (a previous <policy>.critic.pt; not used when '
+                             'resuming)')
     parser.add_argument('--every', type=int, default=1, help='finished missions per round of updates')
     parser.add_argument('--updates', type=int, default=3, help='learner passes over the round\'s episodes')
     parser.add_argument('--eps', type=float, default=0.02, help='exploration floor of the bounded softmax')
@@ -195,11 +325,16 @@ def main(argv=None) -> int:
     if args.every < 1 or args.updates < 1:
         print('trainer: --every and --updates must be >= 1', file=sys.stderr)
         return 2
+    try:   # before joining the graph: what --policy-out holds is resumed, never overwritten
+        state = load_trainer_state(args)
+    except (TrainerStateError, PolicyArtifactError, OSError) as error:
+        print(f'trainer: {error}', file=sys.stderr)
+        return 2
 
     def finish(node: TrainerNode):
         print(f'trainer: {node.missions} missions, {len(node.written)} episode files, {node.rounds} rounds', flush=True)
 
-    return run_node('trainer', argv, lambda: TrainerNode(args), spin, finish=finish,
+    return run_node('trainer', argv, lambda: TrainerNode(args, state), spin, finish=finish,
                     refusals={error: (2, '') for error in (MissionConfigError, PolicyArtifactError, OSError)})
 
 
