@@ -194,6 +194,18 @@ def test_record_then_play_keeps_contents_definitions_timing_and_qos(tmp_path, ro
     assert times[0] <= clock_ns[0] and clock_ns[-1] <= times[-1]
 
 
+def test_a_bad_regex_parameter_is_refused_without_a_traceback(tmp_path, ros_env):
+    """`record --regex '['` is refused at parse time (uav_ipp_train/test/test_cli_validation.py); the same value
+    as a ROS parameter is refused when the node starts: exit 2, a clear line, no bag."""
+    for command in ([BIN / 'record', '-o', tmp_path / 'bag', '--ros-args', '-p', "regex:='['"],
+                    [BIN / 'play', tmp_path / 'none', '--exclude', '(']):
+        result = subprocess.run([str(part) for part in command], env=ros_env, capture_output=True, text=True,
+                                timeout=60)
+        assert result.returncode == 2 and 'is not a regular expression' in result.stderr, result.stderr
+        assert 'Traceback' not in result.stderr
+    assert not (tmp_path / 'bag').exists()
+
+
 def test_killed_recorder_leaves_a_readable_mcap_that_recovers(tmp_path, ros_env):
     bag, rc, log = record_sample(tmp_path, ros_env, 'killed', signal.SIGKILL, flush_period=0.3)
     assert rc == -signal.SIGKILL

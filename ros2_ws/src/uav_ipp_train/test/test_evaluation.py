@@ -125,7 +125,10 @@ def test_evaluate_cli_writes_table_csv_and_plots(tmp_path):
 
 
 def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
-    assert evaluate_cli.main(['--missions', '0', '--out', str(tmp_path)]) == 2
+    for bad in (['--missions', '0'], ['--envs', '0'], ['--envs', '-3'], ['--workers', '0'], ['--envs', 'x']):
+        with pytest.raises(SystemExit) as exit_info:   # at parse time, before any mission
+            evaluate_cli.main([*bad, '--out', str(tmp_path)])
+        assert exit_info.value.code == 2 and f'evaluate: error: argument {bad[0]}' in capsys.readouterr().err
     assert evaluate_cli.main(['--policies', 'teleport', '--missions', '1', '--out', str(tmp_path)]) == 2
     assert 'unknown team policy' in capsys.readouterr().err
 

@@ -3,6 +3,7 @@
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 
 import numpy as np
@@ -12,7 +13,9 @@ from ament_index_python.packages import get_package_prefix
 
 from uav_ipp_agent.encoders import EncoderArtifactError, load_map_encoder
 from uav_ipp_agent.features import MAP_CHANNELS
+from uav_ipp_agent.mission import load_mission
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS
+from uav_ipp_train.adr import map_collection
 from uav_ipp_train.adr.collect_maps_cli import main as collect_main
 from uav_ipp_train.adr.fit_encoder_cli import main as fit_main
 from uav_ipp_train.adr.map_collection import plan_missions, scenario_variants
@@ -85,7 +88,7 @@ def test_collector_refuses_bad_input_with_clear_errors(tmp_path, tiny_dataset, c
         collect_main(['--out', str(tiny_dataset.path), '--missions', '1'])
     assert exit_info.value.code == 2 and '--append' in capsys.readouterr().err
     for bad in (['--maps-per-mission', '100'], ['--missions', '0'], ['--policies', 'teleport'],
-                ['--scenarios', 'image']):
+                ['--scenarios', 'image'], ['--chunk-size', '0'], ['--n-envs', '-1'], ['--secondary-regions', '-2']):
         with pytest.raises(SystemExit) as exit_info:
             collect_main(['--out', str(tmp_path / 'bad'), '--no-progress', *bad])
         assert exit_info.value.code == 2
@@ -101,6 +104,119 @@ def test_collector_appends_only_maps_of_the_same_shape(tmp_path):
     collect_maps(synthetic_map_source(np.random.default_rng(0), 1, grid_size=32), tmp_path / 'small', progress=False)
     with pytest.raises(SystemExit):
         collect_main(['--out', str(tmp_path / 'small'), '--missions', '1', '--append', '--no-progress'])
+
+
+# ---- interrupted and appended collections -------------------------------------------------------------------
+SMALL = dict(maps_per_mission=2, scenarios=('strip', 'corner'), policies=('random', 'lawnmower'), seed=5, n_envs=2,
+             commit_every=2, chunk_size=3, progress=False)   # 6 missions: batches [0, 4] [1, 5] [2] [3]
+
+
+def crash_after(monkeypatch, n_batches):
+    """Make the collection die (as a kill would) when it starts flying batch ``n_batches + 1``."""
+    real, flown = map_collection._fly_batch, []
+
+    def fly(missions, policy, batch, dtype):
+        if len(flown) == n_batches:
+            raise KeyboardInterrupt
+        flown.append([plan.index for plan in batch])
+        yield from real(missions, policy, batch, dtype)
+
+    monkeypatch.setattr(map_collection, '_fly_batch', fly)
+    return flown
+
+
+def same_dataset(a, b):
+    """Bit for bit: metadata and every committed chunk file."""
+    a, b = pathlib.Path(a), pathlib.Path(b)
+    assert json.loads((a / 'metadata.json').read_text()) == json.loads((b / 'metadata.json').read_text())
+    chunks = json.loads((a / 'metadata.json').read_text())['chunks']
+    return all((a / name).read_bytes() == (b / name).read_bytes() for name in chunks)
+
+
+@pytest.fixture(scope='module')
+def uninterrupted(tmp_path_factory):
+    path = tmp_path_factory.mktemp('maps') / 'full'
+    map_collection.collect_env_maps(path, load_mission(), 6, **SMALL)
+    return path
+
+
+def test_an_interrupted_collection_resumes_to_the_uninterrupted_dataset(tmp_path, monkeypatch, uninterrupted):
+    with monkeypatch.context() as patch:
+        crash_after(patch, 2)
+        with pytest.raises(KeyboardInterrupt):
+            map_collection.collect_env_maps(tmp_path / 'maps', load_mission(), 6, **SMALL)
+    assert len(MapDataset.open(tmp_path / 'maps')) == 8          # batches [0, 4] and [1, 5] committed
+    shutil.copytree(tmp_path / 'maps', tmp_path / 'legacy')
+    flown = crash_after(monkeypatch, 99)
+    dataset = map_collection.collect_env_maps(tmp_path / 'maps', load_mission(), 6, **SMALL)
+    assert flown == [[2], [3]]                                   # only the missions not stored yet
+    assert len(dataset) == 12 and same_dataset(tmp_path / 'maps', uninterrupted)
+
+    # a dataset written before collections were recorded resumes from its info the same way
+    metadata = json.loads((tmp_path / 'legacy' / 'metadata.json').read_text())
+    del metadata['info']['collections'], metadata['info']['n_envs']
+    (tmp_path / 'legacy' / 'metadata.json').write_text(json.dumps(metadata))
+    resumed = map_collection.collect_env_maps(tmp_path / 'legacy', load_mission(), 6, **SMALL)
+    np.testing.assert_array_equal(resumed.read(range(12)), MapDataset.open(uninterrupted).read(range(12)))
+    assert resumed.labels == MapDataset.open(uninterrupted).labels
+
+
+def test_a_resume_inside_a_mission_and_through_the_cli(tmp_path, monkeypatch, uninterrupted, capsys):
+    shutil.copytree(uninterrupted, tmp_path / 'maps')       # as if committed mid-mission: 3 of batch [0, 4]'s 4
+    metadata = json.loads((tmp_path / 'maps' / 'metadata.json').read_text())
+    metadata.update(count=3, labels=metadata['labels'][:3], chunks=metadata['chunks'][:1])
+    (tmp_path / 'maps' / 'metadata.json').write_text(json.dumps(metadata))
+    for name in os.listdir(tmp_path / 'maps'):
+        if name.startswith('chunk-') and name != 'chunk-00000.npy':
+            os.remove(tmp_path / 'maps' / name)
+    common = ['--out', str(tmp_path / 'maps'), '--missions', '6', '--maps-per-mission', '2', '--scenarios', 'strip',
+              'corner', '--policies', 'random', 'lawnmower', '--n-envs', '2', '--no-progress']
+    with pytest.raises(SystemExit) as exit_info:                  # other arguments than the interrupted run's
+        collect_main([*common, '--seed', '6', '--append'])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert 'interrupted collection (3 of 12 map sets stored)' in err and '--seed: 6 asked, 5 recorded' in err
+    assert len(MapDataset.open(tmp_path / 'maps')) == 3          # refused before anything was flown or stored
+    with pytest.raises(SystemExit) as exit_info:                  # no --append: refused, pointing to it
+        collect_main([*common, '--seed', '5'])
+    assert exit_info.value.code == 2 and 'complete an interrupted collection' in capsys.readouterr().err
+    assert collect_main([*common, '--seed', '5', '--append']) == 0
+    assert same_dataset(tmp_path / 'maps', uninterrupted)
+
+
+def test_append_with_the_same_arguments_continues_the_missions(tmp_path, uninterrupted):
+    shutil.copytree(uninterrupted, tmp_path / 'maps')
+    dataset = map_collection.collect_env_maps(tmp_path / 'maps', load_mission(), 2, **SMALL)
+    assert len(dataset) == 16
+    records = map_collection.dataset_collections(dataset.metadata)
+    assert [(r['first_map'], r['first_mission'], r['n_missions']) for r in records] == [(0, 0, 6), (12, 6, 2)]
+    maps = dataset.read(range(16))
+    assert not any(np.array_equal(new, old) for new in maps[12:] for old in maps[:12])   # no mission twice
+    # missions 6 and 7 of the seeded plan, as one longer collection flies them (n_envs 1: in index order)
+    longer = map_collection.collect_env_maps(tmp_path / 'longer', load_mission(), 8, **{**SMALL, 'n_envs': 1})
+    np.testing.assert_array_equal(maps[12:], longer.read(range(12, 16)))
+
+
+def test_experiments_reuse_only_their_own_complete_collection(tmp_path, monkeypatch, uninterrupted):
+    """experiments' encoder maps (5 missions x 4 map sets, committed every 16): a crash's partial dataset is
+    completed, a complete one of the same arguments reused as it is, any other refused, never fitted on."""
+    from uav_ipp_train.learning.experiments import scenario_maps
+    base = load_mission()
+    with monkeypatch.context() as patch:
+        crash_after(patch, 3)                                    # batches [0, 4] [1] [2] flown, [3] not
+        with pytest.raises(KeyboardInterrupt):
+            scenario_maps(tmp_path / 'crashed', base, 'strip', 5, seed=3, progress=False)
+    assert len(MapDataset.open(tmp_path / 'crashed')) == 16
+    resumed = scenario_maps(tmp_path / 'crashed', base, 'strip', 5, seed=3, progress=False)
+    straight = scenario_maps(tmp_path / 'straight', base, 'strip', 5, seed=3, progress=False)
+    assert len(resumed) == len(straight) == 20 and same_dataset(tmp_path / 'crashed', tmp_path / 'straight')
+    flown = crash_after(monkeypatch, 0)                          # complete and the same: reused, nothing flown
+    assert len(scenario_maps(tmp_path / 'straight', base, 'strip', 5, seed=3, progress=False)) == 20 and not flown
+    for scenario, missions, seed in (('strip', 6, 3), ('strip', 5, 4), ('corner', 5, 3)):
+        with pytest.raises(ValueError, match='another map collection'):
+            scenario_maps(tmp_path / 'straight', base, scenario, missions, seed=seed, progress=False)
+    with pytest.raises(ValueError, match='another map collection'):   # collect_maps' dataset of other arguments
+        scenario_maps(uninterrupted, base, 'strip', 6, seed=5, progress=False)
 
 
 # ---- fitting on collected maps -------------------------------------------------------------------------------

@@ -9,13 +9,14 @@ from uav_ipp_agent.actor import (
     ActorPolicy,
     PolicyArtifactError,
     encoder_file_for,
+    file_sha256,
 )
 from uav_ipp_agent.encoders import AutoEncoderMapEncoder, ConvAutoEncoder, PCAEncoder
 from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_sim.team_policies import ActorTeamPolicy, encoded_map_features
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
-from uav_ipp_train.learning.training import TrainConfig, Trainer, without_timings
+from uav_ipp_train.learning.training import CheckpointError, TrainConfig, Trainer, without_timings
 
 P = len(ACTOR_PLANES)  # actor planes per UAV
 
@@ -61,6 +62,25 @@ def test_pca_policy_trains_exports_and_flies_with_its_encoder(tmp_path):
     encoder_file_for(policy_path).unlink()
     with pytest.raises(PolicyArtifactError, match='does not exist'):
         ActorPolicy.load(policy_path)
+
+
+def test_a_reused_run_folder_never_mixes_two_encoders(tmp_path):
+    """No checkpoint yet: the new run's encoder replaces the old copy. A checkpoint: another encoder is refused,
+    and resuming flies the run's own copy whatever became of the source."""
+    first, second = pca_artifact(tmp_path / 'first.npz'), pca_artifact(tmp_path / 'second.npz', seed=1)
+    config = TINY.replace(encoder='pca', encoder_path=str(first))
+    run = tmp_path / 'run'
+    assert Trainer(config, run, tensorboard=False).encoder_sha256 == file_sha256(first)
+    trainer = Trainer(config.replace(encoder_path=str(second)), run, tensorboard=False)   # no checkpoint yet
+    assert trainer.encoder_sha256 == file_sha256(second) == file_sha256(run / 'encoder.npz')
+    trainer.save_checkpoint()
+    with pytest.raises(CheckpointError, match='trained with another encoder than .*first.npz'):
+        Trainer(config, run, tensorboard=False)
+    assert file_sha256(run / 'encoder.npz') == file_sha256(second)            # the run's copy is untouched
+    assert Trainer(config.replace(encoder_path=str(second)), run, tensorboard=False).encoder_sha256 == \
+        file_sha256(second)                                                      # the same encoder: fine
+    pca_artifact(second, seed=2)                                                 # the source changed since
+    assert Trainer.resume(run, tensorboard=False).encoder_sha256 == trainer.encoder_sha256
 
 
 @pytest.mark.parametrize('encoder', ['none', 'pca'])

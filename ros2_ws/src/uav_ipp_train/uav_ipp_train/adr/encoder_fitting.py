@@ -85,6 +85,9 @@ class FitPreset:
     threads: int = 1
 
 
+POSITIVE_FIELDS = ('downsample_size', 'max_images', 'pca_components', 'pca_batch_size', 'ae_latent_dim', 'ae_epochs',
+                   'ae_batch_size', 'uae_candidates', 'threads')
+
 PRESETS = {
     'paper': FitPreset(name='paper', max_images=6000, pca_batch_size=4096, ae_epochs=100, ae_batch_size=128),
     'cpu': FitPreset(name='cpu', max_images=2000, pca_batch_size=512, ae_epochs=15, ae_batch_size=32),
@@ -92,9 +95,17 @@ PRESETS = {
 
 
 def resolve_preset(preset: str | FitPreset, **overrides: Any) -> FitPreset:
-    """A named or given preset with the non-None ``overrides`` applied."""
+    """A named or given preset with the non-None ``overrides`` applied (ValueError on an unknown name or a
+    count below 1: zero epochs would silently give an untrained encoder, a zero batch size a crash)."""
+    if isinstance(preset, str) and preset not in PRESETS:
+        raise ValueError(f'unknown fit preset {preset!r}; known: {", ".join(sorted(PRESETS))}')
     base = PRESETS[preset] if isinstance(preset, str) else preset
-    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    resolved = dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    for name in POSITIVE_FIELDS:
+        value = getattr(resolved, name)
+        if value is not None and value < 1:
+            raise ValueError(f'fit preset {resolved.name!r}: {name} must be >= 1, got {value}')
+    return resolved
 
 
 @contextlib.contextmanager

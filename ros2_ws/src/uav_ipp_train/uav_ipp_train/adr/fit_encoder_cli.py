@@ -17,12 +17,13 @@ import json
 import sys
 
 from uav_ipp_agent.encoders import ENCODER_KINDS, EncoderArtifactError
+from uav_ipp_train.adr.cli_args import positive_int
 from uav_ipp_train.adr.encoder_fitting import PRESETS, fit_encoder, resolve_preset
 from uav_ipp_train.adr.map_dataset import MapDataset
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog='fit_encoder', description=__doc__.splitlines()[0])
     parser.add_argument('--kind', choices=ENCODER_KINDS, required=True)
     parser.add_argument('--dataset', required=True, help='map dataset directory (see map_dataset.py)')
     parser.add_argument('--out', required=True, help='artifact path (.npz)')
@@ -31,18 +32,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--log-dir', default=None, help='TensorBoard log directory')
     parser.add_argument('--no-progress', action='store_true')
     overrides = parser.add_argument_group('preset overrides')
-    overrides.add_argument('--max-images', type=int)
-    overrides.add_argument('--downsample-size', type=int)
-    overrides.add_argument('--components', dest='pca_components', type=int)
-    overrides.add_argument('--pca-batch-size', type=int)
-    overrides.add_argument('--epochs', dest='ae_epochs', type=int)
-    overrides.add_argument('--batch-size', dest='ae_batch_size', type=int)
+    overrides.add_argument('--max-images', type=positive_int)
+    overrides.add_argument('--downsample-size', type=positive_int)
+    overrides.add_argument('--components', dest='pca_components', type=positive_int)
+    overrides.add_argument('--pca-batch-size', type=positive_int)
+    overrides.add_argument('--epochs', dest='ae_epochs', type=positive_int)
+    overrides.add_argument('--batch-size', dest='ae_batch_size', type=positive_int)
     overrides.add_argument('--learning-rate', dest='ae_learning_rate', type=float)
     overrides.add_argument('--loss', dest='ae_loss', choices=('mse', 'bce'))
     overrides.add_argument('--tied-weights', dest='ae_tied_weights', action='store_true', default=None)
     overrides.add_argument('--weight-decay', dest='ae_weight_decay', type=float)
-    overrides.add_argument('--uae-candidates', type=int)
-    overrides.add_argument('--threads', type=int,
+    overrides.add_argument('--uae-candidates', type=positive_int)
+    overrides.add_argument('--threads', type=positive_int,
                            help="CPU threads of the fit (torch and BLAS; the preset's: 1). A fit's bits depend on it")
     return parser
 

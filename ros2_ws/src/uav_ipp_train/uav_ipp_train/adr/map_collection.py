@@ -13,15 +13,23 @@ Seeding: mission ``i`` draws its variant and policy by cycling (``i % n_variants
 ``(step, agent)`` pairs from ``numpy.random.default_rng([seed, i])``. Its maps therefore do not depend on
 ``--n-envs`` (missions are batched per variant and policy), and the same arguments give the same dataset.
 
+Interrupted and appended collections: each collection is recorded in the dataset (`collect_env_maps`). One
+left incomplete by a crash is completed by the same arguments (``--append``): only the missions not stored
+yet are flown, and the dataset ends bit for bit as an uninterrupted run leaves it. Appending to a complete
+dataset with the same seed and mix continues its mission indices, so no mission is stored twice; any other
+call on an interrupted collection is refused, naming what differs.
+
 Example::
 
     collect_maps --out data/maps --missions 1500 --maps-per-mission 4 --seed 0
     collect_maps --out data/maps-heldout --missions 200 --seed 1 --secondary-regions 2
+    collect_maps --out data/maps --missions 1500 --maps-per-mission 4 --seed 0 --append   # after a crash
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -34,7 +42,7 @@ from uav_ipp_sim.batched_world import BatchedMissions
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS
 from uav_ipp_sim.world import HELD_OUT_SEED_BASE
-from uav_ipp_train.adr.map_dataset import SUPPORTED_DTYPES, MapDataset, collect_maps
+from uav_ipp_train.adr.map_dataset import METADATA_FILE, SUPPORTED_DTYPES, MapDataset, collect_maps
 
 SECONDARY_SUFFIX = '+secondary'
 
@@ -96,11 +104,14 @@ def plan_missions(n_missions: int, variants: Sequence[ScenarioVariant], policies
 
 
 def rollout_map_source(base_config: MissionConfig, plans: Sequence[MissionPlan], *, n_envs: int = 4,
-                       dtype: str = 'float16') -> Iterator[tuple[np.ndarray, str]]:
+                       dtype: str = 'float16', skip: int = 0) -> Iterator[tuple[np.ndarray, str]]:
     """Fly ``plans`` and yield ``(maps (K, 4, G, G), label)`` per mission, for ``map_dataset.collect_maps``.
 
     Missions of one (variant, policy) are batched ``n_envs`` at a time; batches of the groups are taken in
     turn so the stream stays mixed. A short last batch is padded with repeats whose maps are dropped.
+    ``skip``: the stream's first ``skip`` maps are not yielded (a resumed collection stored them already);
+    batches wholly among them are not flown. A batch flies the same wherever it comes in the stream, so the
+    rest of the stream is what an uninterrupted one yields.
     """
     groups: dict[tuple[ScenarioVariant, str], list[MissionPlan]] = {}
     for plan in plans:
@@ -114,11 +125,20 @@ def rollout_map_source(base_config: MissionConfig, plans: Sequence[MissionPlan],
             if round_index >= len(group_chunks):
                 continue
             variant, policy_name = key
+            batch = group_chunks[round_index]
+            n_maps = sum(len(plan.samples) for plan in batch)
+            if skip >= n_maps:
+                skip -= n_maps
+                continue
             if variant not in missions_by_variant:
                 missions_by_variant[variant] = BatchedMissions(variant.config(base_config), n_envs=envs_per_batch)
             if key not in policies:
                 policies[key] = make_team_policy(policy_name, variant.config(base_config))
-            yield from _fly_batch(missions_by_variant[variant], policies[key], group_chunks[round_index], dtype)
+            for maps, label in _fly_batch(missions_by_variant[variant], policies[key], batch, dtype):
+                dropped = min(skip, len(maps))
+                skip -= dropped
+                if dropped < len(maps):
+                    yield maps[dropped:], label
 
 
 def _fly_batch(missions: BatchedMissions, team_policy, batch: Sequence[MissionPlan],
@@ -140,28 +160,124 @@ def _fly_batch(missions: BatchedMissions, team_policy, batch: Sequence[MissionPl
         yield np.stack(maps), plan.variant.label
 
 
+# What identifies a collection's missions (its record's fields besides where it starts and how many it holds),
+# with the options that set them, for error messages.
+IDENTITY = {'collector_seed': '--seed', 'maps_per_mission': '--maps-per-mission',
+            'scenario_variants': '--scenarios / --secondary-regions', 'policies': '--policies',
+            'mission_config': 'the mission config (--config, --cluster-radius)'}
+
+
+def dataset_collections(metadata: dict) -> list[dict]:
+    """The collections a dataset's maps came from, in storage order (``info['collections']``, see
+    `collect_env_maps`); a dataset written before those records were kept: one, from its info."""
+    info = metadata.get('info') or {}
+    if 'collections' in info:
+        return [dict(record) for record in info['collections']]
+    if info.get('source') == 'env_rollouts' and 'n_missions' in info:
+        return [{'first_map': 0, 'first_mission': 0, 'n_missions': info['n_missions'], 'n_envs': None,
+                 **{key: info.get(key) for key in IDENTITY}}]
+    return []
+
+
+def _collection_end(record: dict) -> int:
+    return record['first_map'] + record['n_missions'] * record['maps_per_mission']
+
+
+def _differences(recorded: dict, asked: dict) -> str:
+    names = {**IDENTITY, 'n_missions': '--missions', 'first_map': 'maps stored before it',
+             'first_mission': 'first mission'}
+    return '; '.join(f'{names[key]}: {asked[key]} asked, {recorded.get(key)} recorded'
+                     if key not in ('mission_config', 'scenario_variants') else f'{names[key]} differs'
+                     for key in asked if recorded.get(key) != asked[key])
+
+
 def collect_env_maps(out: str | Path, base_config: MissionConfig, n_missions: int, *,
                      maps_per_mission: int = 4, scenarios: Sequence[str] = GENERATED_SCENARIOS,
                      secondary_regions: int = 0, policies: Sequence[str] = BASELINE_PLANNERS, seed: int = 0,
                      n_envs: int = 4, dtype: str = 'float16', chunk_size: int = 64, commit_every: int = 16,
-                     progress: bool = True) -> MapDataset:
-    """Collect ``n_missions * maps_per_mission`` map sets into the dataset at ``out`` (appends if it exists)."""
+                     progress: bool = True, existing: str = 'append') -> MapDataset:
+    """Collect ``n_missions * maps_per_mission`` map sets into the dataset at ``out``.
+
+    Every collection is recorded in the dataset's ``info['collections']`` (committed with its first maps):
+    ``first_map`` (maps stored before it), ``first_mission`` (the index of its first mission in the seeded
+    plan), ``n_missions``, ``n_envs`` and its identity (seed, maps per mission, scenario variants, policies,
+    mission config). When a dataset exists at ``out``:
+
+    * its last collection was interrupted (fewer maps stored than it records): the call must ask for that
+      collection (same identity and ``n_missions``, else ValueError naming what differs) and completes it,
+      flying only the missions not stored yet, in the recorded ``n_envs`` batches: the dataset ends exactly as
+      an uninterrupted collection leaves it;
+    * ``existing='append'``: a new collection is appended; with the identity of earlier ones it continues
+      their mission indices (mission ``i`` seeded as in one uninterrupted collection), so no mission is
+      flown twice;
+    * ``existing='resume'``: the dataset must hold this very collection alone (returned as it is when
+      complete); anything else is a ValueError.
+    """
     if n_missions < 1:
         raise ValueError(f'n_missions must be >= 1, got {n_missions}')
     if n_envs < 1:
         raise ValueError(f'n_envs must be >= 1, got {n_envs}')
+    if chunk_size < 1 or commit_every < 1:
+        raise ValueError(f'chunk_size and commit_every must be >= 1, got {chunk_size} and {commit_every}')
     if dtype not in SUPPORTED_DTYPES:
         raise ValueError(f'dtype must be one of {SUPPORTED_DTYPES}, got {dtype!r}')
+    if existing not in ('append', 'resume'):
+        raise ValueError(f"existing must be 'append' or 'resume', got {existing!r}")
     variants = scenario_variants(scenarios, secondary_regions)
     for variant in variants:  # fail before any rollout on a scenario the config cannot fly
         variant.config(base_config)
     for name in dict.fromkeys(policies):
         make_team_policy(name, base_config)
-    plans = plan_missions(n_missions, variants, list(policies), maps_per_mission, base_config.budget,
-                          base_config.n_agents, seed)
-    info = {'source': 'env_rollouts', 'channels': list(MAP_CHANNELS), 'n_missions': n_missions,
-            'maps_per_mission': maps_per_mission, 'scenario_variants': [dataclasses.asdict(v) for v in variants],
-            'policies': list(policies), 'collector_seed': seed, 'mission_config': base_config.to_dict()}
-    source = rollout_map_source(base_config, plans, n_envs=n_envs, dtype=dtype)
-    return collect_maps(source, out, max_maps=n_missions * maps_per_mission, dtype=dtype, chunk_size=chunk_size,
+    plan_missions(1, variants, list(policies), maps_per_mission, base_config.budget, base_config.n_agents, seed)
+    identity = json.loads(json.dumps({
+        'collector_seed': seed, 'maps_per_mission': maps_per_mission,
+        'scenario_variants': [dataclasses.asdict(v) for v in variants], 'policies': list(policies),
+        'mission_config': base_config.to_dict()}))
+    out = Path(out)
+    info = skip = None
+    if not (out / METADATA_FILE).exists():
+        record = {'first_map': 0, 'first_mission': 0, 'n_missions': n_missions, 'n_envs': n_envs, **identity}
+        info = {'source': 'env_rollouts', 'channels': list(MAP_CHANNELS), 'n_missions': n_missions,
+                'maps_per_mission': maps_per_mission, 'scenario_variants': identity['scenario_variants'],
+                'policies': list(policies), 'collector_seed': seed, 'mission_config': identity['mission_config'],
+                'n_envs': n_envs, 'collections': [record]}
+        skip = 0
+    else:
+        dataset = MapDataset.open(out)
+        metadata = dataset.metadata
+        if metadata['dtype'] != dtype:
+            raise ValueError(f"the dataset at {out} stores {metadata['dtype']} maps, not {dtype} (--dtype)")
+        collections, count = dataset_collections(metadata), len(dataset)
+        asked = {**identity, 'n_missions': n_missions}
+        if existing == 'resume':
+            expected = {'first_map': 0, 'first_mission': 0, **asked}
+            if len(collections) != 1 or count > _collection_end(collections[0]) or any(
+                    collections[0].get(key) != value for key, value in expected.items()):
+                detail = (_differences(collections[0], expected) if len(collections) == 1 else
+                          f'it holds {len(collections)} collections')
+                raise ValueError(f'{out} holds another map collection than this one ({detail or f"{count} map sets"});'
+                                 ' remove it or collect elsewhere')
+        last = collections[-1] if collections else None
+        if last is not None and count < _collection_end(last):   # interrupted: complete it, or refuse
+            if any(last.get(key) != value for key, value in asked.items()):
+                raise ValueError(f'{out} holds an interrupted collection ({count - last["first_map"]} of '
+                                 f'{_collection_end(last) - last["first_map"]} map sets stored); complete it with '
+                                 f'its own arguments first ({_differences(last, asked)})')
+            record, skip = last, count - last['first_map']
+            n_envs = last.get('n_envs') or n_envs   # the recorded batches fix the order of the stored maps
+        elif existing == 'resume':   # complete: nothing to fly
+            return dataset
+        else:   # a new collection, continuing the mission indices of earlier ones of the same identity
+            first_mission = sum(c['n_missions'] for c in collections
+                                if all(c.get(key) == identity[key] for key in IDENTITY))
+            record = {'first_map': count, 'first_mission': first_mission, 'n_missions': n_missions,
+                      'n_envs': n_envs, **identity}
+            info = {**metadata['info'], 'collections': collections + [record]}
+            skip = 0
+    first = record['first_mission']
+    plans = plan_missions(first + record['n_missions'], variants, list(policies), maps_per_mission,
+                          base_config.budget, base_config.n_agents, seed)[first:]
+    total = record['n_missions'] * maps_per_mission
+    source = rollout_map_source(base_config, plans, n_envs=n_envs, dtype=dtype, skip=skip)
+    return collect_maps(source, out, max_maps=total - skip, dtype=dtype, chunk_size=chunk_size,
                         seed=seed, commit_every=commit_every, progress=progress, info=info)

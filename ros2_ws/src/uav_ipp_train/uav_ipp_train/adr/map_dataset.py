@@ -58,6 +58,8 @@ class MapDataset:
             raise ValueError(f'dtype must be one of {SUPPORTED_DTYPES}, got {dtype!r}')
         if len(map_shape) != 3:
             raise ValueError(f'map_shape must be (C, H, W), got {tuple(map_shape)}')
+        if int(chunk_size) < 1:
+            raise ValueError(f'chunk_size must be >= 1, got {chunk_size}')
         path.mkdir(parents=True, exist_ok=True)
         metadata = {'format_version': DATASET_FORMAT_VERSION, 'map_shape': [int(n) for n in map_shape],
                     'dtype': dtype, 'count': 0, 'chunk_size': int(chunk_size), 'chunks': [], 'labels': [],
@@ -108,8 +110,10 @@ class MapDataset:
         return dict(collections.Counter(self._metadata['labels']))
 
     # ---- writing --------------------------------------------------------------------------------------------
-    def append(self, maps: np.ndarray, labels: str | Sequence[str]) -> None:
-        """Store ``(N, C, H, W)`` (or one ``(C, H, W)``) maps with their scenario labels, then commit."""
+    def append(self, maps: np.ndarray, labels: str | Sequence[str], *, info: dict[str, Any] | None = None) -> None:
+        """Store ``(N, C, H, W)`` (or one ``(C, H, W)``) maps with their scenario labels, then commit.
+
+        ``info`` (optional) replaces the free-form info in the same commit as the maps."""
         if not self.writable:
             raise PermissionError(f"{self.path} was opened read-only; open it with mode='a' to append")
         maps = np.asarray(maps)
@@ -145,6 +149,8 @@ class MapDataset:
                 os.fsync(f.fileno())
         metadata['count'] = start + len(maps)
         metadata['labels'].extend(str(label) for label in labels)
+        if info is not None:
+            metadata['info'] = json.loads(json.dumps(info))
         self._commit(metadata)
 
     def _commit(self, metadata: dict[str, Any]) -> None:
@@ -191,19 +197,26 @@ def collect_maps(source: Iterable[tuple[np.ndarray, str]], dataset_path: str | o
     """Store ``(maps, scenario_label)`` items (maps ``(C, H, W)`` or ``(N, C, H, W)``) into a dataset.
 
     Creates the dataset from the first item's shape (with ``info`` as its free-form info), or appends to an
-    existing one (``max_maps`` counts the maps stored by this call). Maps are committed every
-    ``commit_every`` images, so a crash loses at most the uncommitted tail.
+    existing one (``max_maps`` counts the maps stored by this call; a given ``info`` replaces the dataset's in
+    the commit of this call's first maps). Maps are committed every ``commit_every`` images, so a crash loses
+    at most the uncommitted tail.
     """
+    if commit_every < 1:
+        raise ValueError(f'commit_every must be >= 1, got {commit_every}')
+    if chunk_size < 1:
+        raise ValueError(f'chunk_size must be >= 1, got {chunk_size}')
     dataset_path = Path(dataset_path)
     dataset = MapDataset.open(dataset_path, 'a') if (dataset_path / METADATA_FILE).exists() else None
+    new_info = info if dataset is not None else None   # a new dataset gets info at creation
     pending_maps: list[np.ndarray] = []
     pending_labels: list[str] = []
     n_pending = n_stored = 0
 
     def flush() -> None:
-        nonlocal n_pending, n_stored
+        nonlocal n_pending, n_stored, new_info
         if pending_maps:
-            dataset.append(np.concatenate(pending_maps), pending_labels)
+            dataset.append(np.concatenate(pending_maps), pending_labels, info=new_info)
+            new_info = None
             n_stored += n_pending
             pending_maps.clear(), pending_labels.clear()
             n_pending = 0

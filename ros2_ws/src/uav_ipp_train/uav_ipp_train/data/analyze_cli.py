@@ -9,6 +9,7 @@ import sys
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_train.data.bag_analysis import analyze_bag
 from uav_ipp_train.data.bag_io import BagError
+from uav_ipp_train.data.cli_args import output_folder_problem
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,12 +21,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     bag = pathlib.Path(args.bag)
     out = pathlib.Path(args.out) if args.out else bag.with_name(bag.name.removesuffix('.mcap') + '_analysis')
+    problem = output_folder_problem(out) if bag.exists() else None   # a missing bag: its own error below
+    if problem:   # before the bag is read
+        parser.error(f'argument -o/--out: {problem}' if args.out else problem)
     try:
         result = analyze_bag(bag, out, args.mission)
-    except (BagError, MissionConfigError, ValueError) as exc:
+    except (BagError, MissionConfigError, ValueError, OSError) as exc:   # OSError: e.g. the disk filled up
         print(f'analyze: error: {exc}', file=sys.stderr)
         return 1
     final = result.get('final') or {}

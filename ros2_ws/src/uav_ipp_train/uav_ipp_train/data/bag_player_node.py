@@ -14,7 +14,6 @@ Example::
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
 
@@ -27,6 +26,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from uav_ipp_agent.node_process import run_node
 from uav_ipp_train.data.bag_io import BagError, BagReader, BagTopic
 from uav_ipp_train.data.bag_recorder_node import message_class
+from uav_ipp_train.data.cli_args import compile_regex, regex
 
 LATCHED_TYPES = ('nav_msgs/msg/OccupancyGrid', 'uav_ipp_msgs/msg/MissionState')
 _SLEEP_SLICE = 0.05  # s: longest sleep, so a signal or a clock tick is never late by more
@@ -53,7 +53,7 @@ class BagPlayer(Node):
         if rate <= 0:
             raise ValueError(f'rate must be > 0, not {rate}')
         self.bag, self.rate, self.clock_hz = bag, rate, clock_hz
-        exclude_re = re.compile(exclude) if exclude else None
+        exclude_re = compile_regex(exclude, 'exclude') if exclude else None
         self.publishers_by_topic = {}
         for topic in bag.topics.values():
             if (topics and topic.name not in topics) or (exclude_re and exclude_re.search(topic.name)):
@@ -133,7 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--clock', type=float, default=0.0, metavar='HZ',
                         help='publish /clock from the bag time at this rate (0: off)')
     parser.add_argument('--topics', nargs='+', default=(), help='play only these topics')
-    parser.add_argument('--exclude', default='', help='regex of topics not to play')
+    parser.add_argument('--exclude', default='', type=regex, help='regex of topics not to play')
     parser.add_argument('-d', '--delay', type=float, default=1.0,
                         help='s to wait after creating the publishers (discovery) before playing')
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',

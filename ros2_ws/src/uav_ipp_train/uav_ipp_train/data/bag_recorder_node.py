@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
-import re
 import sys
 import time
 
@@ -40,6 +39,7 @@ from uav_ipp_train.data.bag_io import (
     make_qos,
     recover_bag,
 )
+from uav_ipp_train.data.cli_args import compile_regex, regex
 
 SUBSCRIPTION_DEPTH = 1000  # the recorder must never be the one that drops messages
 
@@ -73,7 +73,7 @@ class BagRecorder(Node):
         flush_period = self.declare_parameter('flush_period', flush_period).value
         discovery_period = self.declare_parameter('discovery_period', discovery_period).value
         self.max_duration = self.declare_parameter('max_duration', max_duration).value
-        self._pattern = re.compile(self.regex) if self.regex else None
+        self._pattern = compile_regex(self.regex, 'regex') if self.regex else None   # ValueError: refused
         self.types = MessageTypes()
         self.writer = BagWriter(self.output, self.types, compression=compression, custom_data={
             'recorder': 'uav_ipp_train record', 'started': datetime.datetime.now().isoformat(timespec='seconds')})
@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='record', description=__doc__.splitlines()[0])
     parser.add_argument('topics', nargs='*', help='topics to record (in addition to --regex matches)')
     parser.add_argument('-o', '--output', help='bag folder to create (default: bags/mission_<time>)')
-    parser.add_argument('-e', '--regex', default=None,
+    parser.add_argument('-e', '--regex', default=None, type=regex,
                         help=f"record topics matching this regex ('' for none; default {MISSION_TOPIC_PATTERN!r} "
                              'when no topics are given)')
     parser.add_argument('-a', '--all', action='store_true',
@@ -198,7 +198,8 @@ def main(argv=None) -> int:
 
     return run_node('record', argv, lambda: BagRecorder(output, args.topics, regex, args.all, args.compression,
                                                         args.flush_period, args.discovery_period, args.max_duration),
-                    run, refusals={BagError: (1, 'error: ')}, finish=BagRecorder.close)
+                    run, refusals={BagError: (1, 'error: '), ValueError: (2, 'invalid parameter: ')},
+                    finish=BagRecorder.close)
 
 
 if __name__ == '__main__':

@@ -29,6 +29,7 @@ from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.node_process import run_node, spin
 from uav_ipp_train.data.bag_io import BagError, BagReader
 from uav_ipp_train.data.bag_transitions import episodes_from_graph_bag
+from uav_ipp_train.data.cli_args import output_folder_problem
 from uav_ipp_train.data.episode_dataset import (
     TRANSITIONS_TOPIC,
     EpisodeAssembler,
@@ -115,7 +116,11 @@ def collect_from_bag(bag: str, output: str, topic: str, mission=None, keep_incom
 
 def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
-    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    parser = build_parser()
+    args = parser.parse_args(remove_ros_args(argv)[1:])
+    problem = output_folder_problem(args.output)
+    if problem:   # before any bag is read or node started
+        parser.error(f'argument -o/--output: {problem}')
     if args.from_bag:
         try:
             collect_from_bag(args.from_bag, args.output, args.topic, args.mission, not args.drop_incomplete)
@@ -124,7 +129,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     return run_node('collector', argv, lambda: Collector(args.output, args.topic, not args.drop_incomplete), spin,
-                    finish=Collector.close)
+                    refusals={OSError: (2, 'error: ')}, finish=Collector.close)
 
 
 if __name__ == '__main__':

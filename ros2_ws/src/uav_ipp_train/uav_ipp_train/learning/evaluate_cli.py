@@ -25,6 +25,7 @@ from uav_ipp_sim.metrics import METRIC_NAMES
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_sim.world import HELD_OUT_SEED_BASE, held_out_seeds
+from uav_ipp_train.adr.cli_args import positive_int
 from uav_ipp_train.learning.evaluation import (
     fly_policies,
     markdown_paired_table,
@@ -48,12 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help='mission override, e.g. --set scenario.image_path=t.png --set comms.range=15')
     parser.add_argument('--policies', nargs='+', default=list(BASELINE_PLANNERS),
                         help='baselines, coma, or LABEL=PATH of a trained actor artifact')
-    parser.add_argument('--missions', type=int, default=50, help='held-out missions per scenario and policy')
-    parser.add_argument('--n-agents', type=int, help='team size (default: the mission file\'s)')
-    parser.add_argument('--budget', type=int, help='actions per UAV (default: the mission file\'s)')
+    parser.add_argument('--missions', type=positive_int, default=50, help='held-out missions per scenario and policy')
+    parser.add_argument('--n-agents', type=positive_int, help='team size (default: the mission file\'s)')
+    parser.add_argument('--budget', type=positive_int, help='actions per UAV (default: the mission file\'s)')
     parser.add_argument('--seed-base', type=int, default=HELD_OUT_SEED_BASE, help='first held-out seed')
-    parser.add_argument('--envs', type=int, default=10, help='missions stepped at once')
-    parser.add_argument('--workers', type=int, default=usable_cores(),
+    parser.add_argument('--envs', type=positive_int, default=10, help='missions stepped at once')
+    parser.add_argument('--workers', type=positive_int, default=usable_cores(),
                         help='processes flying the missions, one per core (default: this machine\'s usable cores, '
                              '%(default)s); the results are the same for any count')
     parser.add_argument('--out', default='runs/eval', help='output folder')
@@ -62,10 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.missions < 1 or args.workers < 1:
-        print('evaluate: --missions and --workers must be >= 1', file=sys.stderr)
-        return 2
+    args = build_parser().parse_args(argv)   # counts below 1 (--missions, --envs, --workers, ...) exit 2 here
     try:
         base = apply_overrides(load_mission(args.mission), args.set)
         overrides = {k: v for k, v in (('n_agents', args.n_agents), ('budget', args.budget)) if v is not None}

@@ -2,7 +2,8 @@
 
 For every scenario (default: the paper's three, ``strip`` / ``corner`` / ``middle_strip``) and encoder:
 
-1. pca / ae artifacts: maps collected from baseline rollouts of that scenario (`collect_maps_cli.collect_env_maps`)
+1. pca / ae artifacts: maps collected from baseline rollouts of that scenario (`map_collection.collect_env_maps`;
+   a collection left partial by a crash is completed, one of other arguments refused, `scenario_maps`)
    and fitted with the ADR fitting code (`encoder_fitting.fit_encoder`, its ``cpu`` preset unless told
    otherwise), or reused from ``--encoder-dir`` (``{kind}_{scenario}.npz``);
 2. a COMA run of the chosen training preset restricted to that scenario (resumed if its folder holds an
@@ -62,19 +63,25 @@ def encoder_artifact(kind: str, scenario: str, out: Path, base: MissionConfig, *
                      fit_preset: str, seed: int, encoder_dir: Path | None, progress: bool) -> Path:
     """A fitted ``kind`` encoder for ``scenario``: reused from encoder_dir / out, else collected and fitted."""
     from uav_ipp_train.adr.encoder_fitting import fit_encoder
-    from uav_ipp_train.adr.map_collection import collect_env_maps
-    from uav_ipp_train.adr.map_dataset import METADATA_FILE, MapDataset
 
     name = f'{kind}_{scenario}.npz'
     for folder in (encoder_dir, out / 'encoders'):
         if folder is not None and (folder / name).is_file():
             return folder / name
-    maps = out / 'maps' / scenario
-    if (maps / METADATA_FILE).exists():
-        dataset = MapDataset.open(maps)
-    else:
-        dataset = collect_env_maps(maps, base, collect_missions, scenarios=(scenario,), seed=seed, progress=progress)
+    dataset = scenario_maps(out / 'maps' / scenario, base, scenario, collect_missions, seed=seed, progress=progress)
     return fit_encoder(kind, dataset, preset=fit_preset, seed=seed, progress=progress).save(out / 'encoders' / name)
+
+
+def scenario_maps(maps: Path, base: MissionConfig, scenario: str, collect_missions: int, *, seed: int,
+                  progress: bool):
+    """The map dataset the encoders of ``scenario`` are fitted on: ``collect_missions`` baseline rollouts at
+    ``maps``. One already there is reused only if it is this collection (seed, scenario, mission, count) and
+    complete; one left partial by a crash is completed to what an uninterrupted collection gives; any other
+    is refused (ValueError), never fitted on."""
+    from uav_ipp_train.adr.map_collection import collect_env_maps
+
+    return collect_env_maps(maps, base, collect_missions, scenarios=(scenario,), seed=seed, progress=progress,
+                            existing='resume')
 
 
 def train_run(run_dir: Path, config, progress: bool) -> Path:

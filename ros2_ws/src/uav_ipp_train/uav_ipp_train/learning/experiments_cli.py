@@ -13,6 +13,8 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.encoders import library_versions
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
+from uav_ipp_train.adr.cli_args import positive_int
+from uav_ipp_train.adr.encoder_fitting import PRESETS as FIT_PRESETS
 from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table, usable_cores
 from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
@@ -44,15 +46,18 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog='\n'.join(__doc__.splitlines()[2:]))
     parser.add_argument('--out', required=True)
     parser.add_argument('--preset', choices=sorted(PRESETS), default='default')
-    parser.add_argument('--cycles', type=int, help='training cycles per run (default: the preset\'s); a larger value '
-                        'than a finished run\'s extends it (experiments.train_run)')
+    parser.add_argument('--cycles', type=positive_int,
+                        help='training cycles per run (default: the preset\'s); a larger value than a finished '
+                             'run\'s extends it (experiments.train_run)')
     parser.add_argument('--scenarios', nargs='+', default=list(PAPER_SCENARIOS), choices=tuple(SCENARIOS))
     parser.add_argument('--encoders', nargs='+', default=list(ENCODERS), choices=('none', 'pca', 'ae', 'uae'))
     parser.add_argument('--mission', help='mission YAML (default: the packaged paper setup)')
     parser.add_argument('--encoder-dir', help='reuse {kind}_{scenario}.npz artifacts from this folder')
-    parser.add_argument('--collect-missions', type=int, default=300, help='rollouts per scenario for encoder maps')
-    parser.add_argument('--fit-preset', default='cpu', help='encoder_fitting preset (cpu | paper)')
-    parser.add_argument('--eval-missions', type=int, default=50, help='held-out missions per scenario and policy')
+    parser.add_argument('--collect-missions', type=positive_int, default=300,
+                        help='rollouts per scenario for encoder maps')
+    parser.add_argument('--fit-preset', default='cpu', choices=sorted(FIT_PRESETS), help='encoder_fitting preset')
+    parser.add_argument('--eval-missions', type=positive_int, default=50,
+                        help='held-out missions per scenario and policy')
     parser.add_argument('--seed', type=int, default=0,
                         help='seed of the encoder fits (and of the run with --seeds unset)')
     parser.add_argument('--seeds', type=int, nargs='+', help='training seeds per cell (default: --seed); curves get '
@@ -60,12 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--ray', default='', metavar='auto|ADDRESS',
                         help='run one grid cell per Ray task: auto = a local Ray on this machine, ADDRESS = join a '
                              'cluster (learning/experiment_grid.py); finished cells are reused either way')
-    parser.add_argument('--eval-every', type=int, help="cycles between a run's validations (default: the preset's)")
-    parser.add_argument('--threads', type=int, default=2)
-    parser.add_argument('--eval-workers', type=int, default=usable_cores(),
+    parser.add_argument('--eval-every', type=positive_int,
+                        help="cycles between a run's validations (default: the preset's)")
+    parser.add_argument('--threads', type=positive_int, default=2)
+    parser.add_argument('--eval-workers', type=positive_int, default=usable_cores(),
                         help='processes flying the held-out evaluation (default: usable cores, %(default)s); the same '
                              'table for any count')
-    parser.add_argument('--smooth', type=int, default=25, help='moving-average window of the curves (cycles)')
+    parser.add_argument('--smooth', type=positive_int, default=25, help='moving-average window of the curves (cycles)')
     parser.add_argument('--egocentric-actor', action='store_true',
                         help="keep the actor's egocentric map view for 'none' (default: off for a like-for-like study)")
     parser.add_argument('--no-evaluation', action='store_true',
@@ -114,13 +120,13 @@ def main(argv: list[str] | None = None) -> int:
         base = load_mission(args.mission)
         preset = PRESETS[args.preset]
         # A shortened run keeps the preset's shape: exploration is annealed over the same share of the cycles.
-        shortened = {} if not args.cycles else {
+        shortened = {} if args.cycles is None else {
             'cycles': args.cycles,
             'eps_anneal_cycles': max(1, round(args.cycles * preset.eps_anneal_cycles / preset.cycles))}
         preset = preset.replace(seed=args.seed, threads=args.threads, mission_path=args.mission or '',
                                 actor=dataclasses.replace(preset.actor, egocentric=args.egocentric_actor),
                                 **shortened)
-        if args.eval_every:
+        if args.eval_every is not None:
             preset = preset.replace(eval_every=args.eval_every)
         encoder_dir = Path(args.encoder_dir) if args.encoder_dir else None
         seeds = args.seeds or [args.seed]

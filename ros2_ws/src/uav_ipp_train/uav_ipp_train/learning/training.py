@@ -49,7 +49,8 @@ Run folder::
     last_policy.pt     actor at the end of training
     history.csv        one row per cycle (rewards, Q, entropy, losses, eps, timings, validation scores)
     evaluations.json   every validation result
-    encoder.npz        copy of the encoder artifact trained with (pca / ae)
+    encoder.npz        copy of the encoder artifact trained with (pca / ae); a new run in a folder without a
+                       checkpoint replaces another encoder's copy, one beside a checkpoint refuses it
     tb/                TensorBoard scalars
 """
 from __future__ import annotations
@@ -259,7 +260,7 @@ class Trainer:
     """Builds missions, networks and learner from a TrainConfig; `train()` runs cycles until done or stopped."""
 
     def __init__(self, config: TrainConfig, run_dir: str | Path, *, progress: bool = False,
-                 tensorboard: bool = True, mission: MissionConfig | None = None):
+                 tensorboard: bool = True, mission: MissionConfig | None = None, resuming: bool = False):
         self.config, self.run_dir = config, Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.progress, self.tensorboard = progress, tensorboard
@@ -285,10 +286,8 @@ class Trainer:
             self.encoder_choice = json.loads((self.run_dir / 'encoder_choice.json').read_text())
         if config.encoder != 'none':
             self.encoder_path = self.run_dir / 'encoder.npz'
-            source = Path(config.encoder_path)
-            if not self.encoder_path.exists():
-                with atomic_write(self.encoder_path) as f:
-                    f.write(source.read_bytes())
+            if not resuming or not self.encoder_path.exists():   # a resumed run flies its copy, whatever became
+                self._copy_encoder(Path(config.encoder_path))     # of the source since
             self.encoder_sha256 = file_sha256(self.encoder_path)
             encoder = load_encoder(self.encoder_path, expected_kind=config.encoder,
                                    expected_input_shape=(len(MAP_CHANNELS), self.base_mission.grid_size,
@@ -322,6 +321,21 @@ class Trainer:
         self.stopper = EarlyStopping(EVAL_METRICS[config.eval_metric], config.eval_window, config.patience,
                                      config.min_delta)
         self._writer = None
+
+    def _copy_encoder(self, source: Path) -> None:
+        """The run folder's ``encoder.npz``: a copy of ``source``. A copy of another encoder (a folder reused
+        for a new run) is replaced while no checkpoint was trained with it, else refused: a run never mixes
+        two encoders."""
+        if self.encoder_path.exists():
+            if file_sha256(source) == file_sha256(self.encoder_path):
+                return
+            if (self.run_dir / 'checkpoint.pt').exists():
+                raise CheckpointError(
+                    f'{self.run_dir} holds a run trained with another encoder than {source} (its encoder.npz has '
+                    f'sha256 {file_sha256(self.encoder_path)}, {source} {file_sha256(source)}): resume that run '
+                    'or train in a new folder')
+        with atomic_write(self.encoder_path) as f:
+            f.write(source.read_bytes())
 
     # -- rollouts --------------------------------------------------------------------------------------
     def collect(self, eps: float) -> tuple[EpisodeBatch, dict]:
@@ -515,7 +529,7 @@ class Trainer:
         if cycles is not None:
             config = config.replace(cycles=cycles)
         trainer = cls(config, checkpoint.parent, progress=progress, tensorboard=tensorboard,
-                      mission=load_mission(state['mission']))
+                      mission=load_mission(state['mission']), resuming=True)
         if trainer.encoder_sha256 != state['encoder']['sha256']:
             raise CheckpointError(f'checkpoint {checkpoint} was trained with encoder sha256 '
                                   f'{state["encoder"]["sha256"]}, '
