@@ -20,10 +20,9 @@ import time
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from uav_ipp_agent.node_process import run_node
+from uav_ipp_agent.node_process import parse_node_args, run_node
 from uav_ipp_train.data.bag_io import BagError, BagReader, BagTopic
 from uav_ipp_train.data.bag_recorder_node import message_class
 from uav_ipp_train.data.cli_args import compile_regex, regex
@@ -145,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
-    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    args = parse_node_args(build_parser(), argv)
     try:
         bag = BagReader(args.bag)
     except BagError as exc:

@@ -26,10 +26,9 @@ import time
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 
 from uav_ipp_agent import qos
-from uav_ipp_agent.node_process import run_node, spin
+from uav_ipp_agent.node_process import parse_node_args, run_node, spin
 from uav_ipp_train.data.bag_io import (
     MISSION_TOPIC_PATTERN,
     BagError,
@@ -177,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
-    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    args = parse_node_args(build_parser(), argv)
     output = args.output or datetime.datetime.now().strftime('bags/mission_%Y%m%d_%H%M%S')
     if args.recover:
         try:

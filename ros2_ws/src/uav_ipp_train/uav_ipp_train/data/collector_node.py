@@ -21,12 +21,11 @@ import argparse
 import sys
 
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from uav_ipp_msgs.msg import MissionState, Transition
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.mission import MissionConfigError
-from uav_ipp_agent.node_process import run_node, spin
+from uav_ipp_agent.node_process import parse_node_args, run_node, spin
 from uav_ipp_train.data.bag_io import BagError, BagReader
 from uav_ipp_train.data.bag_transitions import episodes_from_graph_bag
 from uav_ipp_train.data.cli_args import output_folder_problem
@@ -117,7 +116,7 @@ def collect_from_bag(bag: str, output: str, topic: str, mission=None, keep_incom
 def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
     parser = build_parser()
-    args = parser.parse_args(remove_ros_args(argv)[1:])
+    args = parse_node_args(parser, argv)
     problem = output_folder_problem(args.output)
     if problem:   # before any bag is read or node started
         parser.error(f'argument -o/--output: {problem}')

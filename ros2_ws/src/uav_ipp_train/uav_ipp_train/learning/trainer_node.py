@@ -44,7 +44,6 @@ from pathlib import Path
 
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image
 from uav_ipp_msgs.msg import CommsPacket, MissionState
 
@@ -52,7 +51,7 @@ from uav_ipp_agent import qos
 from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, save_policy
 from uav_ipp_agent.atomic_files import atomic_write, companion_pending, file_sha256, finish_companion, resolve_companion
 from uav_ipp_agent.mission import MissionConfigError, load_mission
-from uav_ipp_agent.node_process import run_node, spin
+from uav_ipp_agent.node_process import parse_node_args, run_node, spin
 from uav_ipp_agent.onboard import DEFAULT_POLICY
 from uav_ipp_train.data.bag_transitions import MissionInputs, episodes_from_inputs
 from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_dataset_info, write_episode
@@ -321,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = sys.argv if argv is None else argv
-    args = build_parser().parse_args(remove_ros_args(argv)[1:])
+    args = parse_node_args(build_parser(), argv)
     if args.every < 1 or args.updates < 1:
         print('trainer: --every and --updates must be >= 1', file=sys.stderr)
         return 2
