@@ -32,7 +32,7 @@ REFUSED = [  # (executable, --ros-args, what the one line must name)
     (SIM, ['-p', 'goal_timeout'], "cannot start: Failed to parse ROS arguments: Couldn't parse parameter override"),
     (RELAY, ['-p', 'mode:=drivers', '-p', 'latency:=.nan'], 'latency is nan'),
     (RELAY, ['-p', 'round_timeout:=abc'], "parameter 'round_timeout' to 'abc' of type 'STRING'"),
-    *[(('uav_ipp_train', name), ['-p', 'regex'], "cannot start: Failed to parse ROS arguments")
+    *[(('uav_ipp_train', name), ['-p', 'regex'], 'cannot start: Failed to parse ROS arguments')
       for name in ('record', 'play', 'collector', 'trainer')],
 ]
 
