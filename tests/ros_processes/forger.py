@@ -7,8 +7,8 @@ On each new RUNNING /mission/state (step t, read off the sim's signed state) it 
     patch, on /uavN/comms/in, before M's own (half unsigned, half with a tag under another key), and one
     on /uavM/comms/out for the relay to forward;
   - a valid neighbouring-node goal stamped for step t on /uavN/goal_pose, before the agent's own;
-  - an all-1.0 image and a lattice-valid pose elsewhere, stamped for step t and for step t + 1 (what a
-    second sim or a spoofer would send), and a flood of images stamped in the future and in the past;
+  - a flood of images stamped in the future and in the past, then an all-1.0 image and a lattice-valid pose
+    elsewhere, stamped for step t and for step t + 1 (what a second sim or a spoofer would send);
 and, at the first step after 0 it sees, a MissionState declaring every UAV failed and the mission aborted
 (unsigned, then with a tag under another key). Prints a JSON report of what it sent on its last line.
 """
@@ -95,15 +95,17 @@ def main() -> int:
             goal = position + (np.array([5.0, 0.0, 0.0]) if position[0] <= 40 else np.array([-5.0, 0.0, 0.0]))
             goals[i].publish(pose_stamped(goal, time_msg(now)))
             sent['goals'] += 1
+            # the flood first: the camera topic is best effort, depth 5, so frames published after it would push
+            # this step's forged frames out of a busy agent's queue before it reads them (what the test counts)
+            for k in range(1, 11):
+                for stamp in (now + k * 1_000_000_000, max(now - k * 1_000_000_000, 0)):
+                    images[i].publish(image_msg(bright, time_msg(stamp), f'uav{i}/camera'))
+                    sent['flood'] += 1
             for stamp in (now, now + STEP_NS):  # this step's and, waiting in the agent's buffer, the next one's
                 images[i].publish(image_msg(bright, time_msg(stamp), f'uav{i}/camera'))
                 poses[i].publish(pose_stamped(goal, time_msg(stamp)))
                 sent['images'] += 1
                 sent['poses'] += 1
-            for k in range(1, 11):
-                for stamp in (now + k * 1_000_000_000, max(now - k * 1_000_000_000, 0)):
-                    images[i].publish(image_msg(bright, time_msg(stamp), f'uav{i}/camera'))
-                    sent['flood'] += 1
             for step in range(t, t + 3):
                 marker = marker_msg(step, time_msg(now))
                 comms_in[i].publish(marker if step % 2 else OTHER_KEY.sign(marker))
