@@ -1,6 +1,7 @@
 """Bad configuration and bad input at the edges of the real node processes (real DDS on loopback): a parameter of
-the wrong type or value is one line and exit code 2; the comms relay ignores and counts mission states and true
-poses it cannot follow and keeps relaying; a node that dies of an unexpected error still writes its record."""
+the wrong type or value is one line and exit code 2; the comms relay ignores and counts mission states, true
+poses and packet steps it cannot follow and keeps relaying; a node that dies of an unexpected error still writes
+its record."""
 import json
 import pathlib
 import signal
@@ -58,7 +59,7 @@ def relay_record(tmp_path, ros_env, mode: str) -> tuple[dict, str]:
                               '-p', f'record_path:={record}', '-p', 'mission.n_agents:=2'],
                              env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        helper = subprocess.run([sys.executable, str(HELPERS / 'bad_relay_inputs.py'), '30'], env=ros_env,
+        helper = subprocess.run([sys.executable, str(HELPERS / 'bad_relay_inputs.py'), '30', mode], env=ros_env,
                                 capture_output=True, text=True, timeout=90)
         alive = relay.poll() is None
         relay.send_signal(signal.SIGINT)
@@ -75,6 +76,10 @@ def test_relay_ignores_and_counts_mission_states_and_poses_it_cannot_follow(tmp_
     record, log = relay_record(tmp_path, ros_env, mode)
     counts = record['counts']
     assert counts['rejected_states'] == 2 and counts['rejected_poses'] == 1, counts
+    # a step past the budget, and in lock-step one too far ahead of the state, opens no round and is not relayed
+    assert counts['off_step'] == (2 if mode == 'lockstep' else 1), counts
+    assert 'for step 4000000000: outside the mission (steps 0 .. 14)' in log, log
+    assert list(record['bytes_per_step']) == ['1', '2'], record   # nothing counted for the steps it dropped
     assert counts['forwarded'] >= 1, counts
     assert 'UAVs [5] are not in 0 .. 1' in log and "n_agents 9 is not the mission's 2" in log, log
     assert '3 poses for 2 UAVs' in log, log

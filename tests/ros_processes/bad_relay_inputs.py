@@ -1,10 +1,12 @@
 """Feed the comms relay (2 UAVs) mission states and true poses it cannot follow, then a good step (test helper).
 
-Usage: bad_relay_inputs.py WAIT_S
+Usage: bad_relay_inputs.py WAIT_S lockstep|drivers
 
 Each bad state (a UAV index outside the team, another team size) is followed by a packet from uav0, which
-a relay that followed the state would route to the missing UAV. Then one step with a good state, poses and a
-packet from uav0: the helper exits 0 once that packet reaches /uav1/comms/in, 1 if it never does.
+a relay that followed the state would route to the missing UAV. Packets for steps the mission cannot be at
+follow: one past the budget (4,000,000,000) and, in lock-step, one 7 steps ahead of the state (step 8).
+Then one step with a good state, poses and a packet from uav0: the helper exits 0 once that packet reaches
+/uav1/comms/in, 1 if it never does.
 """
 import sys
 import time
@@ -36,14 +38,14 @@ def poses(step: int, count: int = 2) -> PoseArray:
 
 def packet(step: int) -> CommsPacket:
     msg = CommsPacket(sender_id=0, sequence=step, mission_step=step, remaining_budget=5)
-    msg.header.stamp.sec = step
+    msg.header.stamp.sec = min(step, 2**31 - 1)
     msg.header.frame_id = 'map'
     msg.sender_pose.orientation.w = 1.0
     return msg
 
 
 def main() -> int:
-    wait = float(sys.argv[1])
+    wait, mode = float(sys.argv[1]), sys.argv[2]
     rclpy.init()
     node = rclpy.create_node('bad_relay_inputs')
     heard = []
@@ -65,6 +67,9 @@ def main() -> int:
     send('state', state(1, 9, [0, 1]))        # another team size
     send('packet', packet(1))
     send('poses', poses(1, count=3))          # three true poses for two UAVs
+    send('packet', packet(4_000_000_000))     # past the mission's budget
+    if mode == 'lockstep':
+        send('packet', packet(8))             # 7 steps ahead of the state (step 1)
     send('poses', poses(2))
     send('state', state(2, 2, [0, 1]))
     send('packet', packet(2))

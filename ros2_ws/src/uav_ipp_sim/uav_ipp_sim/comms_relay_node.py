@@ -13,8 +13,11 @@ with sender_id 0xFFFF, no patches) on the same topic through the same writer, so
 delivery puts it after every forwarded packet of the round: the agent then knows it has all of them
 (uav_ipp_agent.onboard). Packets forwarded as raw CDR bytes, unchanged. Packets for a closed round
 (late), from a UAV that is not live, or whose sender_id does not match their topic are dropped and
-counted. A mission state for another team size or naming UAVs outside it (`rejected_states`) and true
-poses that are not one finite position per UAV (`rejected_poses`) are ignored, logged and counted.
+counted, as are packets whose mission_step is outside the mission (0 .. budget) or, in lock-step, more than
+`STEP_LEAD` steps ahead of the latest mission state (`off_step`): a packet can open a round only for a step
+the mission can be at, so the relay's bookkeeping stays bounded by the budget whatever it is sent. A mission
+state for another team size or naming UAVs outside it (`rejected_states`) and true poses that are not one
+finite position per UAV (`rejected_poses`) are ignored, logged and counted.
 Counters and packet sizes are written to record_path (JSON) when the mission ends.
 
 With `mode:=drivers` (the sim in drivers mode, where UAVs are at different steps at any moment) there
@@ -67,6 +70,9 @@ PARAMETERS = (
 )
 
 
+STEP_LEAD = 2   # a UAV's packet for step t follows the sim's state of step t - 1 (its round closed on it)
+
+
 @dataclass
 class Round:
     """The packets of one mission step."""
@@ -112,13 +118,13 @@ class CommsRelayNode(Node):
         self._order = 0
         self.counts = {'received': 0, 'forwarded': 0, 'markers': 0, 'out_of_range': 0, 'dropped': 0,
                        'late': 0, 'not_live': 0, 'spoofed': 0, 'malformed': 0, 'unauthenticated': 0, 'rounds': 0,
-                       'rounds_timed_out': 0, 'rejected_states': 0, 'rejected_poses': 0}
+                       'rounds_timed_out': 0, 'rejected_states': 0, 'rejected_poses': 0, 'off_step': 0}
         try:
             self.auth = node_team_auth(p['team_key_file'], self.get_logger(),
                                        'the relay forwards forged packets and obeys forged mission state')
         except TeamKeyError as error:
             raise MissionConfigError(str(error)) from error
-        self.packet_bytes: list[int] = []
+        self.packet_sizes = {'count': 0, 'sum': 0, 'max': 0}   # running: a flood cannot grow a list
         self.step_bytes: dict[int, int] = {}
         self.record_written = False
         self.in_pubs = [self.create_publisher(CommsPacket, f'uav{i}/comms/in', qos.COMMS_OUT) for i in range(n)]
@@ -204,22 +210,40 @@ class CommsRelayNode(Node):
             self.get_logger().warning(f'packet on /uav{topic_sender}/comms/out claims sender {msg.sender_id}: dropped')
             return
         step = int(msg.mission_step)
+        problem = self._off_step(step)
+        if problem:
+            return self._rejected('off_step', f'packet from uav{topic_sender} for step {step}: {problem}')
         if self.mode == 'drivers':
-            self.packet_bytes.append(len(data))
-            self.step_bytes[step] = self.step_bytes.get(step, 0) + len(data)
+            self._count_bytes(step, len(data))
             self._forward_now(topic_sender, data, now)
             return
         if step in self.closed_steps:
             self.counts['late'] += 1
             self.get_logger().warning(f'late packet from uav{topic_sender} for closed step {step}: dropped')
             return
-        self.packet_bytes.append(len(data))
-        self.step_bytes[step] = self.step_bytes.get(step, 0) + len(data)
+        self._count_bytes(step, len(data))
         rnd = self.rounds.get(step)
         if rnd is None:
             rnd = self.rounds[step] = Round(step, stamp_ns(msg.header.stamp), now)
         rnd.packets.append((topic_sender, data, now))
         self._try_close(rnd)
+
+    def _off_step(self, step: int) -> str:
+        """Why a packet's mission step cannot be one the mission is at ('' when it can)."""
+        budget = self.mission.budget
+        if not 0 <= step <= budget:
+            return f'outside the mission (steps 0 .. {budget})'
+        current = self.latest_state.step if self.latest_state is not None else 0
+        if self.mode == 'lockstep' and step > current + STEP_LEAD:
+            return f'more than {STEP_LEAD} steps ahead of the mission state (step {current})'
+        return ''
+
+    def _count_bytes(self, step: int, size: int):
+        sizes = self.packet_sizes
+        sizes['count'] += 1
+        sizes['sum'] += size
+        sizes['max'] = max(sizes['max'], size)
+        self.step_bytes[step] = self.step_bytes.get(step, 0) + size
 
     def _forward_now(self, sender: int, data: bytes, arrival: float):
         """Drivers mode: forward one packet to the live teammates in range now (no rounds, no markers)."""
@@ -345,11 +369,11 @@ class CommsRelayNode(Node):
         """Counters and sizes (JSON, atomic); called at the mission end and at shutdown."""
         if not self.record_path:
             return
-        sizes = np.asarray(self.packet_bytes, dtype=np.float64)
+        sizes = self.packet_sizes
         record = {'counts': self.counts, 'publisher_alarms': self.watch.alarms, 'authenticated': self.auth.enabled,
                   'drop_probability': self.drop_probability, 'latency_s': self.latency,
-                  'packet_bytes_mean': float(sizes.mean()) if sizes.size else 0.0,
-                  'packet_bytes_max': int(sizes.max()) if sizes.size else 0,
+                  'packet_bytes_mean': sizes['sum'] / sizes['count'] if sizes['count'] else 0.0,
+                  'packet_bytes_max': sizes['max'],
                   'bytes_per_step': {str(k): v for k, v in sorted(self.step_bytes.items())},
                   'full_map_bytes_int8': int(self.mission.grid_size ** 2),
                   'full_map_bytes_float32': int(4 * self.mission.grid_size ** 2)}
