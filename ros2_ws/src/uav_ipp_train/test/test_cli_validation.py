@@ -1,13 +1,31 @@
 """Bad values on the training-side command lines: argparse's error and exit status 2 at parse time, before any
 slow work or file is written; never a traceback, a silent fallback to a default or an untrained artifact."""
+import argparse
+
 import pytest
 
-from uav_ipp_train.adr import collect_maps_cli, fit_encoder_cli
+from uav_ipp_train.adr import collect_maps_cli, fit_encoder_cli, select_encoder_cli
 from uav_ipp_train.adr.encoder_fitting import resolve_preset
 from uav_ipp_train.adr.map_dataset import MapDataset
+from uav_ipp_train.bringup import mission_cli
+from uav_ipp_train.cli_args import (
+    compile_regex,
+    fraction,
+    nonnegative_float,
+    output_folder_problem,
+    positive_float,
+    ros_domain_id,
+)
 from uav_ipp_train.data import analyze_cli, bag_player_node, bag_recorder_node, collector_node
-from uav_ipp_train.data.cli_args import compile_regex, output_folder_problem
-from uav_ipp_train.learning import experiments_cli
+from uav_ipp_train.learning import experiments_cli, train_cli, train_offline_cli, trainer_node
+
+NUMBER_CLIS = {   # name -> (main, whether its argv starts with the program name, as a ROS node's does)
+    'mission': (mission_cli.main, False), 'play': (bag_player_node.main, True),
+    'record': (bag_recorder_node.main, True), 'train': (train_cli.main, False),
+    'trainer': (trainer_node.main, True), 'train_offline': (train_offline_cli.main, False),
+    'select_encoder': (select_encoder_cli.main, False), 'fit_encoder': (fit_encoder_cli.main, False),
+    'collect_maps': (collect_maps_cli.main, False),
+}
 
 
 def refused(main, argv, capsys, message):
@@ -81,3 +99,52 @@ def test_collector_and_analyze_refuse_an_output_folder_they_cannot_write(tmp_pat
     assert 'not a folder' in output_folder_problem(blocked)
     assert output_folder_problem('/proc/no/such/folder')          # unwritable even for root
     assert output_folder_problem(tmp_path / 'new' / 'folder') is None and not (tmp_path / 'new').exists()
+
+
+def test_numbers_are_checked_where_they_are_typed():
+    for text in ('0', '-1', 'nan', 'inf', 'x'):
+        with pytest.raises(argparse.ArgumentTypeError):
+            positive_float(text)
+    assert positive_float('0.25') == 0.25 and nonnegative_float('0') == 0.0 and fraction('1') == 1.0
+    for bad in ('-0.1', 'nan'):
+        with pytest.raises(argparse.ArgumentTypeError):
+            nonnegative_float(bad)
+    for bad in ('1.5', '-0.01', 'nan'):
+        with pytest.raises(argparse.ArgumentTypeError):
+            fraction(bad)
+    assert ros_domain_id('0') == 0 and ros_domain_id('232') == 232
+    for bad in ('233', '-1', '1.5'):
+        with pytest.raises(argparse.ArgumentTypeError):
+            ros_domain_id(bad)
+
+
+@pytest.mark.parametrize('cli, argv, message', [
+    ('mission', ['--latency', 'nan'], 'argument --latency: must be a finite number'),
+    ('mission', ['--timeout', '-1'], 'argument --timeout: must be a number > 0'),
+    ('mission', ['--drop-probability', '1.5'], 'argument --drop-probability: must be in [0, 1]'),
+    ('mission', ['--min-step-period', '-1'], 'argument --min-step-period: must be a number >= 0'),
+    ('mission', ['--domain-id', '300'], 'argument --domain-id: must be a ROS domain id in 0 .. 232'),
+    ('mission', ['--observers', '-1'], 'argument --observers: must be an integer >= 0'),
+    ('play', ['bag', '--rate', '0'], 'argument -r/--rate: must be a number > 0'),
+    ('record', ['--flush-period', '0'], 'argument --flush-period: must be a number > 0'),
+    ('train', ['--actor-lr', 'nan'], 'argument --actor-lr: must be a finite number'),
+    ('train', ['--n-envs', '0'], 'argument --n-envs: must be a positive integer'),
+    ('train', ['--seed', '-3'], 'argument --seed: must be an integer >= 0'),
+    ('trainer', ['--policy-out', 'p.pt', '--eps', '2'], 'argument --eps: must be in [0, 1]'),
+    ('train_offline', ['--out', 'p.pt', '--updates', '0'], 'argument --updates: must be a positive integer'),
+    ('select_encoder', ['--min-explained-variance', '1.5'], 'argument --min-explained-variance: must be in [0, 1]'),
+    ('fit_encoder', ['--learning-rate', '-1'], 'argument --learning-rate: must be a number > 0'),
+    ('collect_maps', ['--cluster-radius', '0'], 'argument --cluster-radius: must be a number > 0'),
+])
+def test_a_bad_number_is_refused_at_parse_time(tmp_path, capsys, monkeypatch, cli, argv, message):
+    monkeypatch.chdir(tmp_path)   # anything a CLI wrote despite the refusal would land here
+    main, with_prog = NUMBER_CLIS[cli]
+    refused(main, [cli, *argv] if with_prog else argv, capsys, f'{cli}: error: {message}')
+    assert not any(tmp_path.iterdir()), list(tmp_path.iterdir())
+
+
+def test_mission_refuses_a_ros_domain_id_from_the_environment_it_cannot_use(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv('ROS_DOMAIN_ID', 'abc')
+    refused(mission_cli.main, [], capsys, "mission: error: ROS_DOMAIN_ID: invalid integer 'abc'")
+    assert not (tmp_path / 'runs').exists()

@@ -11,6 +11,7 @@ One subpackage per job (each __init__ says what it holds and what it may import)
 - `bringup/`   running a whole graph: launcher, run report; the launch file is `launch/mission.launch.py`
                at the package root, as ROS expects (mission)
 - `plots.py`   figures shared by every job
+- `cli_args.py` argparse value types shared by every command line (a bad number is refused at parse time)
 
 The simulator that training and evaluation step is `uav_ipp_sim.batched_world`, its team policies
 `uav_ipp_sim.team_policies`. Imports: anything here may import uav_ipp_sim, uav_ipp_agent and

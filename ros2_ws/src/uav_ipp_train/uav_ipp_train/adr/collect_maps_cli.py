@@ -13,9 +13,9 @@ from pathlib import Path
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS, SCENARIOS
-from uav_ipp_train.adr.cli_args import nonnegative_int, positive_int
 from uav_ipp_train.adr.map_collection import collect_env_maps
 from uav_ipp_train.adr.map_dataset import METADATA_FILE, SUPPORTED_DTYPES
+from uav_ipp_train.cli_args import nonnegative_int, positive_float, positive_int
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,12 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
                         choices=tuple(SCENARIOS))
     parser.add_argument('--secondary-regions', type=nonnegative_int, default=0,
                         help='also fly every scenario with this many secondary regions of interest')
-    parser.add_argument('--cluster-radius', type=float, default=None,
+    parser.add_argument('--cluster-radius', type=positive_float, default=None,
                         help="random-field cluster radius in m (default: the mission config's)")
     parser.add_argument('--policies', nargs='+', default=list(BASELINE_PLANNERS),
                         help='team policies, mixed across missions (names of evaluation.make_team_policy)')
     parser.add_argument('--config', default=None, help='mission YAML (default: the built-in mission)')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=nonnegative_int, default=0)
     parser.add_argument('--n-envs', type=positive_int, default=4, help='missions stepped at once')
     parser.add_argument('--dtype', choices=SUPPORTED_DTYPES, default='float16')
     parser.add_argument('--chunk-size', type=positive_int, default=64, help='maps per memory-mapped chunk file')

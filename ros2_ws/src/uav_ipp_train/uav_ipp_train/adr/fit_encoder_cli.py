@@ -17,9 +17,9 @@ import json
 import sys
 
 from uav_ipp_agent.encoders import ENCODER_KINDS, EncoderArtifactError
-from uav_ipp_train.adr.cli_args import positive_int
 from uav_ipp_train.adr.encoder_fitting import PRESETS, fit_encoder, resolve_preset
 from uav_ipp_train.adr.map_dataset import MapDataset
+from uav_ipp_train.cli_args import nonnegative_float, nonnegative_int, positive_float, positive_int
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--dataset', required=True, help='map dataset directory (see map_dataset.py)')
     parser.add_argument('--out', required=True, help='artifact path (.npz)')
     parser.add_argument('--preset', choices=sorted(PRESETS), default='cpu')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=nonnegative_int, default=0)
     parser.add_argument('--log-dir', default=None, help='TensorBoard log directory')
     parser.add_argument('--no-progress', action='store_true')
     overrides = parser.add_argument_group('preset overrides')
@@ -38,10 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     overrides.add_argument('--pca-batch-size', type=positive_int)
     overrides.add_argument('--epochs', dest='ae_epochs', type=positive_int)
     overrides.add_argument('--batch-size', dest='ae_batch_size', type=positive_int)
-    overrides.add_argument('--learning-rate', dest='ae_learning_rate', type=float)
+    overrides.add_argument('--learning-rate', dest='ae_learning_rate', type=positive_float)
     overrides.add_argument('--loss', dest='ae_loss', choices=('mse', 'bce'))
     overrides.add_argument('--tied-weights', dest='ae_tied_weights', action='store_true', default=None)
-    overrides.add_argument('--weight-decay', dest='ae_weight_decay', type=float)
+    overrides.add_argument('--weight-decay', dest='ae_weight_decay', type=nonnegative_float)
     overrides.add_argument('--uae-candidates', type=positive_int)
     overrides.add_argument('--threads', type=positive_int,
                            help="CPU threads of the fit (torch and BLAS; the preset's: 1). A fit's bits depend on it")

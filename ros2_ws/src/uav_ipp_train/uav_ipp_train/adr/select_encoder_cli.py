@@ -35,6 +35,7 @@ from uav_ipp_agent.encoders import AutoEncoderMapEncoder, EncoderArtifactError, 
 from uav_ipp_train.adr.encoder_fitting import downsample_maps, fit_pca, resolve_preset
 from uav_ipp_train.adr.encoder_selection import ENCODER_COST_ORDER, SelectionRule, measure_complexity, select_encoder
 from uav_ipp_train.adr.map_dataset import MapDataset
+from uav_ipp_train.cli_args import fraction, nonnegative_float, nonnegative_int, positive_int
 
 
 def scenario_halves(labels: Sequence[str], block: int = 1) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -106,20 +107,20 @@ def format_table(result: Mapping[str, Any]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog='select_encoder', description=__doc__.splitlines()[0])
     parser.add_argument('--heldout', required=True, help='held-out map dataset (other missions than the fit data)')
     parser.add_argument('--dataset', help='fit dataset, to fit the PCA when --pca is not given')
     parser.add_argument('--pca', help='PCA artifact (default: fit one on --dataset)')
     parser.add_argument('--ae', help='ae artifact to score')
     parser.add_argument('--uae', help='uae artifact to score')
-    parser.add_argument('--components', type=int, default=121, help='PCA components when fitting (11 x 11)')
-    parser.add_argument('--downsample-size', type=int, default=None, help='resolution when fitting the PCA')
-    parser.add_argument('--tolerance', type=float, default=SelectionRule.tolerance)
-    parser.add_argument('--absolute-tolerance', type=float, default=SelectionRule.absolute_tolerance)
-    parser.add_argument('--min-explained-variance', type=float, default=SelectionRule.min_explained_variance)
+    parser.add_argument('--components', type=positive_int, default=121, help='PCA components when fitting (11 x 11)')
+    parser.add_argument('--downsample-size', type=positive_int, default=None, help='resolution when fitting the PCA')
+    parser.add_argument('--tolerance', type=nonnegative_float, default=SelectionRule.tolerance)
+    parser.add_argument('--absolute-tolerance', type=nonnegative_float, default=SelectionRule.absolute_tolerance)
+    parser.add_argument('--min-explained-variance', type=fraction, default=SelectionRule.min_explained_variance)
     parser.add_argument('--expect-missing-regions', action='store_true',
                         help='prefer uae when its error under erasure is lower (occluded / lost map regions)')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=nonnegative_int, default=0)
     parser.add_argument('--out', help='JSON file for the choices and measured numbers')
     return parser
 

@@ -26,6 +26,7 @@ from uav_ipp_train.bringup.launcher import (
     team_fits,
     team_key,
 )
+from uav_ipp_train.cli_args import fraction, nonnegative_float, nonnegative_int, positive_float, ros_domain_id
 
 
 def _run_dir_problem(run_dir: str) -> str:
@@ -92,34 +93,35 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--planner', default=GraphOptions.planner, choices=PLANNER_NAMES)
     parser.add_argument('--policy', default='', help='policy artifact for --planner coma (default: the shipped one)')
     parser.add_argument('--encoder', default='', help='encoder artifact for --planner coma (default: the recorded one)')
-    parser.add_argument('--drop-probability', type=float, default=GraphOptions.drop_probability,
+    parser.add_argument('--drop-probability', type=fraction, default=GraphOptions.drop_probability,
                         help='relay: per-delivery loss probability')
-    parser.add_argument('--latency', type=float, default=GraphOptions.latency, help='relay: delivery delay (s)')
-    parser.add_argument('--goal-timeout', type=float, default=GraphOptions.goal_timeout,
+    parser.add_argument('--latency', type=nonnegative_float, default=GraphOptions.latency,
+                        help='relay: delivery delay (s)')
+    parser.add_argument('--goal-timeout', type=positive_float, default=GraphOptions.goal_timeout,
                         help='sim: s a UAV has to answer a step')
-    parser.add_argument('--round-timeout', type=float, default=GraphOptions.round_timeout,
+    parser.add_argument('--round-timeout', type=positive_float, default=GraphOptions.round_timeout,
                         help='relay: s to wait for a step\'s packets')
-    parser.add_argument('--comms-wait-timeout', type=float, default=GraphOptions.comms_wait_timeout,
+    parser.add_argument('--comms-wait-timeout', type=positive_float, default=GraphOptions.comms_wait_timeout,
                         help='agents: s to wait for the round-end marker')
-    parser.add_argument('--startup-timeout', type=float, default=GraphOptions.startup_timeout,
+    parser.add_argument('--startup-timeout', type=positive_float, default=GraphOptions.startup_timeout,
                         help='sim: s to wait for the graph')
-    parser.add_argument('--min-step-period', type=float, default=GraphOptions.min_step_period,
+    parser.add_argument('--min-step-period', type=nonnegative_float, default=GraphOptions.min_step_period,
                         help='sim: wall s a step lasts at least (e.g. 1.0 to follow the mission live)')
-    parser.add_argument('--timeout', type=float, default=600.0, help='s before the whole mission is given up')
+    parser.add_argument('--timeout', type=positive_float, default=600.0, help='s before the whole mission is given up')
     parser.add_argument('--runs-dir', default='runs', help='parent of the run folder (default: runs/)')
     parser.add_argument('--run-dir', default='',
                         help='exact run folder, new or empty: an earlier run\'s folder is refused (exit 2) '
                              '(default: a fresh runs/<time>-seed<k>-<planner>)')
-    parser.add_argument('--domain-id', type=int, default=None,
+    parser.add_argument('--domain-id', type=ros_domain_id, default=None,
                         help='ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else a free one leased for the run)')
     parser.add_argument('--mode', choices=('lockstep', 'drivers'), default=GraphOptions.mode,
                         help='lockstep (one image per step) or drivers (pose and camera streams, kinematics, TF; '
                              'docs/drivers.md)')
-    parser.add_argument('--real-time-factor', type=float, default=GraphOptions.real_time_factor,
+    parser.add_argument('--real-time-factor', type=positive_float, default=GraphOptions.real_time_factor,
                         help='drivers mode: sim seconds per wall second (default 4)')
-    parser.add_argument('--sim-timeout', type=float, default=GraphOptions.sim_timeout,
+    parser.add_argument('--sim-timeout', type=positive_float, default=GraphOptions.sim_timeout,
                         help='agents and relay: s without the sim before they write their records and end')
-    parser.add_argument('--observers', type=int, default=0,
+    parser.add_argument('--observers', type=nonnegative_int, default=0,
                         help='the sim waits for this many more observers (e.g. a live trainer) on every UAV\'s topics')
     parser.add_argument('--record', action='store_true', help='also record a rosbag2 (mcap) of the mission topics')
     parser.add_argument('--no-report', action='store_true', help='skip metrics.json and report.png')
@@ -131,7 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.domain_id is None and os.environ.get('ROS_DOMAIN_ID'):
+        try:
+            args.domain_id = ros_domain_id(os.environ['ROS_DOMAIN_ID'])
+        except argparse.ArgumentTypeError as error:
+            parser.error(f'ROS_DOMAIN_ID: {error}')
     try:
         problem = _run_dir_problem(args.run_dir)   # before anything starts: an earlier run's records stay
         if problem:
@@ -157,9 +165,8 @@ def main(argv=None) -> int:
     except (MissionConfigError, PackageNotFoundError) as error:
         print(f'mission: {error}', file=sys.stderr)
         return 2
-    explicit = args.domain_id if args.domain_id is not None else os.environ.get('ROS_DOMAIN_ID')
     with contextlib.ExitStack() as stack:
-        domain_id = int(explicit) if explicit not in (None, '') else stack.enter_context(lease_ros_domain())
+        domain_id = args.domain_id if args.domain_id is not None else stack.enter_context(lease_ros_domain())
         return _run(args, config, ros_parameters, domain_id)
 
 

@@ -7,9 +7,9 @@ import pathlib
 import sys
 
 from uav_ipp_agent.mission import MissionConfigError
+from uav_ipp_train.cli_args import output_folder_problem
 from uav_ipp_train.data.bag_analysis import analyze_bag
 from uav_ipp_train.data.bag_io import BagError
-from uav_ipp_train.data.cli_args import output_folder_problem
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,9 +23,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from uav_ipp_agent.node_process import parse_node_args, run_node
+from uav_ipp_train.cli_args import compile_regex, nonnegative_float, positive_float, regex
 from uav_ipp_train.data.bag_io import BagError, BagReader, BagTopic
 from uav_ipp_train.data.bag_recorder_node import message_class
-from uav_ipp_train.data.cli_args import compile_regex, regex
 
 LATCHED_TYPES = ('nav_msgs/msg/OccupancyGrid', 'uav_ipp_msgs/msg/MissionState')
 _SLEEP_SLICE = 0.05  # s: longest sleep, so a signal or a clock tick is never late by more
@@ -128,16 +128,16 @@ class BagPlayer(Node):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='play', description=__doc__.splitlines()[0])
     parser.add_argument('bag', help='rosbag2 folder or .mcap file')
-    parser.add_argument('-r', '--rate', type=float, default=1.0, help='playback speed factor')
-    parser.add_argument('--clock', type=float, default=0.0, metavar='HZ',
+    parser.add_argument('-r', '--rate', type=positive_float, default=1.0, help='playback speed factor')
+    parser.add_argument('--clock', type=nonnegative_float, default=0.0, metavar='HZ',
                         help='publish /clock from the bag time at this rate (0: off)')
     parser.add_argument('--topics', nargs='+', default=(), help='play only these topics')
     parser.add_argument('--exclude', default='', type=regex, help='regex of topics not to play')
-    parser.add_argument('-d', '--delay', type=float, default=1.0,
+    parser.add_argument('-d', '--delay', type=nonnegative_float, default=1.0,
                         help='s to wait after creating the publishers (discovery) before playing')
-    parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
+    parser.add_argument('--wait-for-subscribers', type=nonnegative_float, default=0.0, metavar='S',
                         help='before playing, wait up to S s until every topic has a subscriber (after --delay)')
-    parser.add_argument('--hold', type=float, default=0.0,
+    parser.add_argument('--hold', type=nonnegative_float, default=0.0,
                         help='s to stay up after the last message (latched topics stay available)')
     return parser
 

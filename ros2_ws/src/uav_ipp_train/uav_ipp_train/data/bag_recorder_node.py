@@ -29,6 +29,7 @@ from rclpy.node import Node
 
 from uav_ipp_agent import qos
 from uav_ipp_agent.node_process import parse_node_args, run_node, spin
+from uav_ipp_train.cli_args import compile_regex, nonnegative_float, positive_float, regex
 from uav_ipp_train.data.bag_io import (
     MISSION_TOPIC_PATTERN,
     BagError,
@@ -38,7 +39,6 @@ from uav_ipp_train.data.bag_io import (
     make_qos,
     recover_bag,
 )
-from uav_ipp_train.data.cli_args import compile_regex, regex
 
 SUBSCRIPTION_DEPTH = 1000  # the recorder must never be the one that drops messages
 
@@ -166,9 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('-a', '--all', action='store_true',
                         help='record every topic (/rosout, /parameter_events only when named)')
     parser.add_argument('--compression', choices=('zstd', 'none'), default='zstd', help='mcap chunk compression')
-    parser.add_argument('--flush-period', type=float, default=1.0, help='s between fsynced chunks')
-    parser.add_argument('--discovery-period', type=float, default=0.5, help='s between topic discoveries')
-    parser.add_argument('--max-duration', type=float, default=0.0, help='stop after this many s (0: never)')
+    parser.add_argument('--flush-period', type=positive_float, default=1.0, help='s between fsynced chunks')
+    parser.add_argument('--discovery-period', type=positive_float, default=0.5, help='s between topic discoveries')
+    parser.add_argument('--max-duration', type=nonnegative_float, default=0.0, help='stop after this many s (0: never)')
     parser.add_argument('--recover', metavar='BAG',
                         help='rewrite an unfinalized bag (killed recorder) as a finalized one at --output; no ROS')
     return parser

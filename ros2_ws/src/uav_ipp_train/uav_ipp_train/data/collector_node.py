@@ -26,9 +26,9 @@ from uav_ipp_msgs.msg import MissionState, Transition
 from uav_ipp_agent import qos
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.node_process import parse_node_args, run_node, spin
+from uav_ipp_train.cli_args import output_folder_problem
 from uav_ipp_train.data.bag_io import BagError, BagReader
 from uav_ipp_train.data.bag_transitions import episodes_from_graph_bag
-from uav_ipp_train.data.cli_args import output_folder_problem
 from uav_ipp_train.data.episode_dataset import (
     TRANSITIONS_TOPIC,
     EpisodeAssembler,

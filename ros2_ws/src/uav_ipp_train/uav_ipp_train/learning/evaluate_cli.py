@@ -25,7 +25,7 @@ from uav_ipp_sim.metrics import METRIC_NAMES
 from uav_ipp_sim.team_policies import BASELINE_PLANNERS, make_team_policy
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_sim.world import HELD_OUT_SEED_BASE, held_out_seeds
-from uav_ipp_train.adr.cli_args import positive_int
+from uav_ipp_train.cli_args import nonnegative_int, positive_int
 from uav_ipp_train.learning.evaluation import (
     fly_policies,
     markdown_paired_table,
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--missions', type=positive_int, default=50, help='held-out missions per scenario and policy')
     parser.add_argument('--n-agents', type=positive_int, help='team size (default: the mission file\'s)')
     parser.add_argument('--budget', type=positive_int, help='actions per UAV (default: the mission file\'s)')
-    parser.add_argument('--seed-base', type=int, default=HELD_OUT_SEED_BASE, help='first held-out seed')
+    parser.add_argument('--seed-base', type=nonnegative_int, default=HELD_OUT_SEED_BASE, help='first held-out seed')
     parser.add_argument('--envs', type=positive_int, default=10, help='missions stepped at once')
     parser.add_argument('--workers', type=positive_int, default=usable_cores(),
                         help='processes flying the missions, one per core (default: this machine\'s usable cores, '

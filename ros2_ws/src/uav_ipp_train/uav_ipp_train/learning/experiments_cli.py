@@ -13,8 +13,8 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.encoders import library_versions
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
-from uav_ipp_train.adr.cli_args import positive_int
 from uav_ipp_train.adr.encoder_fitting import PRESETS as FIT_PRESETS
+from uav_ipp_train.cli_args import nonnegative_int, positive_int
 from uav_ipp_train.learning.evaluation import markdown_paired_table, markdown_table, usable_cores
 from uav_ipp_train.learning.experiment_grid import Cell, run_cells
 from uav_ipp_train.learning.experiments import (
@@ -58,10 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--fit-preset', default='cpu', choices=sorted(FIT_PRESETS), help='encoder_fitting preset')
     parser.add_argument('--eval-missions', type=positive_int, default=50,
                         help='held-out missions per scenario and policy')
-    parser.add_argument('--seed', type=int, default=0,
+    parser.add_argument('--seed', type=nonnegative_int, default=0,
                         help='seed of the encoder fits (and of the run with --seeds unset)')
-    parser.add_argument('--seeds', type=int, nargs='+', help='training seeds per cell (default: --seed); curves get '
-                        '95 %% bands across them, the table one row per seed')
+    parser.add_argument('--seeds', type=nonnegative_int, nargs='+',
+                        help='training seeds per cell (default: --seed); curves get 95 %% bands across them, the '
+                             'table one row per seed')
     parser.add_argument('--ray', default='', metavar='auto|ADDRESS',
                         help='run one grid cell per Ray task: auto = a local Ray on this machine, ADDRESS = join a '
                              'cluster (learning/experiment_grid.py); finished cells are reused either way')

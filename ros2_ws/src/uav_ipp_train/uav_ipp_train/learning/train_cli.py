@@ -22,6 +22,7 @@ from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, encoder_file_f
 from uav_ipp_agent.encoders import EncoderArtifactError
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_sim.terrain import SCENARIOS
+from uav_ipp_train.cli_args import nonnegative_float, nonnegative_int, positive_float, positive_int
 from uav_ipp_train.learning.training import PRESETS, CheckpointError, Trainer
 
 
@@ -42,26 +43,28 @@ def build_parser() -> argparse.ArgumentParser:
                             'fly the encoder it picks; the choice and its evidence go into the run folder '
                             '(encoder_choice.json) and every exported policy')
     group.add_argument('--encoder-path', help='encoder artifact (.npz from fit_encoder) for pca / ae / uae')
-    group.add_argument('--cycles', type=int)
+    group.add_argument('--cycles', type=positive_int)
     group.add_argument('--lookahead', action=argparse.BooleanOptionalAction, default=None,
                        help='the actor reads the lookahead planes (expected gain of each move)')
-    group.add_argument('--imitation-cycles', type=int,
+    group.add_argument('--imitation-cycles', type=nonnegative_int,
                        help='first cycles clone greedy_weighted (behaviour-cloning warm start; needs --lookahead)')
     group.add_argument('--learner', choices=('coma', 'mappo'), help="coma (the paper's) or mappo")
-    group.add_argument('--seed', type=int)
-    group.add_argument('--threads', type=int, help='torch CPU threads')
-    group.add_argument('--workers', type=int,
+    group.add_argument('--seed', type=nonnegative_int)
+    group.add_argument('--threads', type=positive_int, help='torch CPU threads')
+    group.add_argument('--workers', type=positive_int,
                        help='mission worker processes stepping the collection missions (default 1: in this process); '
                             'the batches are the same for any count')
-    group.add_argument('--n-envs', type=int, help='missions stepped at once')
-    group.add_argument('--episodes-per-cycle', type=int)
-    group.add_argument('--eval-every', type=int)
-    group.add_argument('--eval-missions', type=int, help='validation missions per scenario')
-    group.add_argument('--patience', type=int, help='validations without windowed improvement before stopping')
-    group.add_argument('--data-passes', type=int, help="passes over a cycle's batch (COMA data_passes, MAPPO epochs)")
-    group.add_argument('--batch-size', type=int, help='agent-samples per gradient step')
-    group.add_argument('--actor-lr', type=float, help="the learner's actor Adam rate")
-    group.add_argument('--imitation-coef', type=float,
+    group.add_argument('--n-envs', type=positive_int, help='missions stepped at once')
+    group.add_argument('--episodes-per-cycle', type=positive_int)
+    group.add_argument('--eval-every', type=positive_int)
+    group.add_argument('--eval-missions', type=positive_int, help='validation missions per scenario')
+    group.add_argument('--patience', type=positive_int,
+                       help='validations without windowed improvement before stopping')
+    group.add_argument('--data-passes', type=positive_int,
+                       help="passes over a cycle's batch (COMA data_passes, MAPPO epochs)")
+    group.add_argument('--batch-size', type=positive_int, help='agent-samples per gradient step')
+    group.add_argument('--actor-lr', type=positive_float, help="the learner's actor Adam rate")
+    group.add_argument('--imitation-coef', type=nonnegative_float,
                        help="weight of greedy_weighted's cross-entropy in the actor loss")
     parser.add_argument('--no-progress', action='store_true')
     parser.add_argument('--no-tensorboard', action='store_true')

@@ -15,6 +15,7 @@ import torch
 
 from uav_ipp_agent.actor import ActorPolicy, PolicyArtifactError, save_policy
 from uav_ipp_agent.onboard import DEFAULT_POLICY
+from uav_ipp_train.cli_args import fraction, nonnegative_int, positive_int
 from uav_ipp_train.data.episode_dataset import EpisodeDataset, episodes_from_bag
 from uav_ipp_train.learning.offline import CriticArtifactError, offline_updates, save_critic
 
@@ -27,10 +28,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--out', required=True, help='policy artifact to write (.pt)')
     parser.add_argument('--init-critic', default='', help='critic artifact to warm-start from (a --critic-out)')
     parser.add_argument('--critic-out', default='', help='write the trained critic here (default: <out>.critic.pt)')
-    parser.add_argument('--updates', type=int, default=5, help='learner updates over the episodes')
-    parser.add_argument('--eps', type=float, default=0.02, help='exploration floor of the bounded softmax')
-    parser.add_argument('--seed', type=int, default=0)
-    parser.add_argument('--threads', type=int, default=1, help='torch CPU threads')
+    parser.add_argument('--updates', type=positive_int, default=5, help='learner updates over the episodes')
+    parser.add_argument('--eps', type=fraction, default=0.02, help='exploration floor of the bounded softmax')
+    parser.add_argument('--seed', type=nonnegative_int, default=0)
+    parser.add_argument('--threads', type=positive_int, default=1, help='torch CPU threads')
     return parser
 
 

@@ -53,6 +53,7 @@ from uav_ipp_agent.atomic_files import atomic_write, companion_pending, file_sha
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_agent.node_process import parse_node_args, run_node, spin
 from uav_ipp_agent.onboard import DEFAULT_POLICY
+from uav_ipp_train.cli_args import fraction, nonnegative_int, positive_int
 from uav_ipp_train.data.bag_transitions import MissionInputs, episodes_from_inputs
 from uav_ipp_train.data.episode_dataset import EpisodeAssembler, write_dataset_info, write_episode
 from uav_ipp_train.learning.offline import CriticArtifactError, offline_updates, save_critic
@@ -311,10 +312,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--init-critic', default='',
                         help='critic the first round warm-starts from (a previous <policy>.critic.pt; not used when '
                              'resuming)')
-    parser.add_argument('--every', type=int, default=1, help='finished missions per round of updates')
-    parser.add_argument('--updates', type=int, default=3, help='learner passes over the round\'s episodes')
-    parser.add_argument('--eps', type=float, default=0.02, help='exploration floor of the bounded softmax')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--every', type=positive_int, default=1, help='finished missions per round of updates')
+    parser.add_argument('--updates', type=positive_int, default=3, help='learner passes over the round\'s episodes')
+    parser.add_argument('--eps', type=fraction, default=0.02, help='exploration floor of the bounded softmax')
+    parser.add_argument('--seed', type=nonnegative_int, default=0)
     return parser
 
 
