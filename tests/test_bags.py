@@ -25,6 +25,7 @@ from uav_ipp_train.data.bag_io import BagReader, BagWriter, make_qos
 
 HELPERS = pathlib.Path(__file__).parent / 'ros_processes'
 sys.path.insert(0, str(HELPERS))
+from process_control import stop  # noqa: E402
 from publish_mission_topics import round_messages  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -36,17 +37,6 @@ ALL_TOPICS = sorted(ROUND_TOPICS + ['/ground_truth/map'])
 
 def start(command, env, log: pathlib.Path):
     return subprocess.Popen([str(c) for c in command], env=env, stdout=log.open('w'), stderr=subprocess.STDOUT)
-
-
-def stop(process, sig=signal.SIGINT, timeout=20) -> int:
-    if process.poll() is None:
-        process.send_signal(sig)
-    try:
-        return process.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-        raise
 
 
 def kill_all(*processes):

@@ -4,7 +4,6 @@ round of COMA updates per mission with the critic warm-started from the previous
 that the agents, restarted on it, fly in the next mission."""
 import json
 import pathlib
-import signal
 import subprocess
 import sys
 import time
@@ -17,6 +16,9 @@ from uav_ipp_agent.actor import ActorPolicy
 from uav_ipp_agent.onboard import DEFAULT_POLICY
 from uav_ipp_train.bringup.launcher import default_mission_file, executable_path, prepare_mission
 from uav_ipp_train.data.episode_dataset import EpisodeDataset
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent / 'ros_processes'))
+from process_control import stop  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -52,12 +54,7 @@ def start_trainer(tmp_path, ros_env, *args):
 
 
 def stop_trainer(trainer) -> str:
-    trainer.send_signal(signal.SIGINT)
-    try:
-        trainer.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        trainer.kill()
-        trainer.wait()
+    stop(trainer)
     return trainer.log.read_text()
 
 

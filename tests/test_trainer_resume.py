@@ -5,9 +5,10 @@ round's policy/critic pair or the new one. Rounds are run through the node's own
 replaced by a seeded perturbation (no graph, no episodes needed)."""
 import json
 import os
+import pathlib
 import shutil
-import signal
 import subprocess
+import sys
 import time
 from types import SimpleNamespace
 
@@ -30,6 +31,9 @@ from uav_ipp_train.learning.trainer_node import (
     load_trainer_state,
     rounds_file,
 )
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent / 'ros_processes'))
+from process_control import stop  # noqa: E402
 
 N_AGENTS = 2
 
@@ -93,23 +97,15 @@ def test_a_restarted_trainer_resumes_its_export(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize('crash_at', [1, 2, 3, 4, 5])
-def test_a_crash_during_a_rounds_export_leaves_a_pair_that_resumes(tmp_path, monkeypatch, crash_at):
+def test_a_crash_during_a_rounds_export_leaves_a_pair_that_resumes(tmp_path, monkeypatch, crash_on_replace, crash_at):
     out = tmp_path / 'live.pt'
     args = parse(out)
     _, actor1, critic1 = run_round(args, load_trainer_state(args), monkeypatch, 1)
     state = load_trainer_state(args)
-    renames, real_replace = [], os.replace
-
-    def crashing_replace(src, dst):
-        renames.append(os.path.basename(dst))
-        if len(renames) == crash_at:
-            raise OSError('simulated crash')
-        return real_replace(src, dst)
-
-    with monkeypatch.context() as patch:
-        patch.setattr(os, 'replace', crashing_replace)
-        with pytest.raises(OSError, match='simulated crash'):
-            run_round(args, state, monkeypatch, 2)
+    crash_on_replace(crash_at)
+    with pytest.raises(OSError, match='simulated crash'):
+        run_round(args, state, monkeypatch, 2)
+    monkeypatch.undo()   # disarmed; run_round patches what it needs again
     # renames: the critic's staging file, its pending file, the policy (the commit), the critic, rounds.json
     after = load_trainer_state(args)
     committed = crash_at >= 4
@@ -152,16 +148,6 @@ def start_trainer(tmp_path, ros_env, policy_out):
                                 '--policy-out', str(policy_out), '--mission', str(default_mission_file())],
                                env=ros_env, stdout=log.open('w'), stderr=subprocess.STDOUT, text=True)
     return process, log
-
-
-def stop(process):
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 @pytest.mark.ros

@@ -31,20 +31,13 @@ def pending_files(folder):
 
 
 @pytest.mark.parametrize('crash_at', [1, 2, 3])
-def test_a_crash_while_replacing_a_policy_and_its_encoder_leaves_a_pair_that_loads(tmp_path, monkeypatch, crash_at):
+def test_a_crash_while_replacing_a_policy_and_its_encoder_leaves_a_pair_that_loads(tmp_path, monkeypatch,
+                                                                                   crash_on_replace, crash_at):
     old_network, old_encoder = pca_policy(tmp_path, 0)
     new_network, new_encoder = pca_policy(tmp_path, 1)
     target = tmp_path / 'export' / 'policy.pt'
     save_policy(target, old_network, old_encoder)
-    renames, real_replace = [], os.replace
-
-    def crashing_replace(src, dst):
-        renames.append(os.path.basename(dst))
-        if len(renames) == crash_at:
-            raise OSError('simulated crash')
-        return real_replace(src, dst)
-
-    monkeypatch.setattr(os, 'replace', crashing_replace)
+    crash_on_replace(crash_at)
     with pytest.raises(OSError, match='simulated crash'):
         save_policy(target, new_network, new_encoder)
     monkeypatch.undo()
