@@ -19,59 +19,11 @@ import tempfile
 from pathlib import Path
 
 
-def positive_int(text: str) -> int:
-    """An integer >= 1."""
-    value = _int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f'must be a positive integer (>= 1), got {text!r}')
-    return value
-
-
-def nonnegative_int(text: str) -> int:
-    """An integer >= 0."""
-    value = _int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f'must be an integer >= 0, got {text!r}')
-    return value
-
-
 def _int(text: str) -> int:
     try:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f'invalid integer {text!r}') from None
-
-
-def ros_domain_id(text: str) -> int:
-    """A ROS_DOMAIN_ID: an integer in 0 .. 232 (the highest whose DDS ports fit in 16 bits)."""
-    value = _int(text)
-    if not 0 <= value <= 232:
-        raise argparse.ArgumentTypeError(f'must be a ROS domain id in 0 .. 232, got {text!r}')
-    return value
-
-
-def positive_float(text: str) -> float:
-    """A finite number > 0 (a period, a timeout, a rate)."""
-    value = _finite(text)
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f'must be a number > 0, got {text!r}')
-    return value
-
-
-def nonnegative_float(text: str) -> float:
-    """A finite number >= 0 (a delay or a duration where 0 means none)."""
-    value = _finite(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f'must be a number >= 0, got {text!r}')
-    return value
-
-
-def fraction(text: str) -> float:
-    """A number in [0, 1] (a probability, a share)."""
-    value = _finite(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f'must be in [0, 1], got {text!r}')
-    return value
 
 
 def _finite(text: str) -> float:
@@ -82,6 +34,30 @@ def _finite(text: str) -> float:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f'must be a finite number, got {text!r}')
     return value
+
+
+def _value_type(name: str, parse, accepts, requirement: str, doc: str):
+    """An argparse type: ``parse(text)``, refused unless ``accepts(value)``, with 'must be <requirement>'."""
+    def value_type(text: str):
+        value = parse(text)
+        if not accepts(value):
+            raise argparse.ArgumentTypeError(f'must be {requirement}, got {text!r}')
+        return value
+    value_type.__name__ = value_type.__qualname__ = name
+    value_type.__doc__ = doc
+    return value_type
+
+
+positive_int = _value_type('positive_int', _int, lambda v: v >= 1, 'a positive integer (>= 1)', 'An integer >= 1.')
+nonnegative_int = _value_type('nonnegative_int', _int, lambda v: v >= 0, 'an integer >= 0', 'An integer >= 0.')
+ros_domain_id = _value_type('ros_domain_id', _int, lambda v: 0 <= v <= 232, 'a ROS domain id in 0 .. 232',
+                            'A ROS_DOMAIN_ID: 0 .. 232, the highest whose DDS ports fit in 16 bits.')
+positive_float = _value_type('positive_float', _finite, lambda v: v > 0, 'a number > 0',
+                             'A finite number > 0 (a period, a timeout, a rate).')
+nonnegative_float = _value_type('nonnegative_float', _finite, lambda v: v >= 0, 'a number >= 0',
+                                'A finite number >= 0 (a delay or a duration where 0 means none).')
+fraction = _value_type('fraction', _finite, lambda v: 0 <= v <= 1, 'in [0, 1]',
+                       'A number in [0, 1] (a probability, a share).')
 
 
 def compile_regex(text: str, what: str = 'regex') -> re.Pattern:
