@@ -306,7 +306,7 @@ def test_fuse_on_arrival_fuses_at_once_and_masks_fresh_teammates():
     assert not agent.receive(TeamPacket(RELAY_SENDER_ID, 0, 0, np.zeros(3), 0))  # markers: ignored
     assert agent.counts[REJECTED_PACKETS] == 0 and not agent.round_closed
     for step in (-1, config.budget + 1):
-        with pytest.raises(Rejected):
+        with pytest.raises(Rejected, match=r'outside the mission \(steps 0 \.\. 4\)'):
             agent.receive(teammate_packet(config, START + [1, 0, 0], sequence=5, step=step))
     assert agent.counts[REJECTED_PACKETS] == 2
     decision = agent.decide()

@@ -57,6 +57,7 @@ from .packets import (
     max_patch_scale,
     packet_digest,
     patch_problem,
+    step_problem,
 )
 from .planners import AgentView, LookaheadGains, make_planner
 from .rejections import (
@@ -335,9 +336,9 @@ class OnboardAgent:
             self._reject(REJECTED_PACKETS, f'packet from unknown sender {packet.sender} '
                                            f'(team 0..{self.config.n_agents - 1}, self {self.agent_id})')
         if self.fuse_on_arrival:
-            if not 0 <= packet.step <= self.config.budget:
-                self._reject(REJECTED_PACKETS, f'packet from {packet.sender} for step {packet.step} is outside '
-                                               f'the mission (steps 0..{self.config.budget})')
+            problem = step_problem(packet.step, self.config.budget)
+            if problem:
+                self._reject(REJECTED_PACKETS, f'packet from {packet.sender} for step {packet.step}: {problem}')
         else:
             expected = self.step + 1 if self._decided else self.step  # oldest step whose patches are still fused
             if packet.step < expected:

@@ -90,6 +90,14 @@ def patch_problem(patch: CellPatch, grid_size: int, max_side: int | None = None,
     return ''
 
 
+def step_problem(step: int, budget: int) -> str:
+    """Why a packet's mission step cannot be one of the mission's steps 0 .. budget ('' when it can): the window
+    both the agents (`onboard.OnboardAgent.receive`) and the comms relay apply to every packet."""
+    if not 0 <= step <= budget:
+        return f'outside the mission (steps 0 .. {budget})'
+    return ''
+
+
 def max_patch_scale(logodds_clip: float) -> float:
     """The largest `CellPatch.scale` a measurement can produce: increments are clipped to +-logodds_clip
     (camera.likelihood_to_logodds) and quantized to 127 codes (belief.quantize_increments)."""

@@ -49,6 +49,7 @@ from uav_ipp_agent.atomic_files import atomic_write
 from uav_ipp_agent.graph_watch import PublisherWatch
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_agent.node_process import parse_node_args, require_positive, run_node, spin_until
+from uav_ipp_agent.packets import step_problem
 from uav_ipp_agent.ros_messages import declare_mission, declare_parameters, marker_msg, position_of, stamp_ns, time_msg
 from uav_ipp_agent.team_auth import TeamKeyError, node_team_auth
 
@@ -230,9 +231,9 @@ class CommsRelayNode(Node):
 
     def _off_step(self, step: int) -> str:
         """Why a packet's mission step cannot be one the mission is at ('' when it can)."""
-        budget = self.mission.budget
-        if not 0 <= step <= budget:
-            return f'outside the mission (steps 0 .. {budget})'
+        problem = step_problem(step, self.mission.budget)
+        if problem:
+            return problem
         current = self.latest_state.step if self.latest_state is not None else 0
         if self.mode == 'lockstep' and step > current + STEP_LEAD:
             return f'more than {STEP_LEAD} steps ahead of the mission state (step {current})'
