@@ -26,6 +26,7 @@ setup(
             'train = uav_ipp_train.learning.train_cli:main',
             'evaluate = uav_ipp_train.learning.evaluate_cli:main',
             'experiments = uav_ipp_train.learning.experiments_cli:main',
+            'recipe_table = uav_ipp_train.learning.recipe_table_cli:main',
             'train_offline = uav_ipp_train.learning.train_offline_cli:main',
             'trainer = uav_ipp_train.learning.trainer_node:main',
             # adr/

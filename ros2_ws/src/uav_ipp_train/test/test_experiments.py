@@ -157,3 +157,19 @@ def test_takeoff_is_the_first_window_above_the_threshold_and_the_run_table_count
     assert '| corner | pca | 0 | 320 | +0.276 | 112 | 1.45 |' in table
     assert '| corner | pca | 1 | 280 | +0.050 | - | - |' in table
     assert 'corner pca 1 of 2' in table
+
+
+def test_recipe_table_takes_each_cells_widest_study():
+    from uav_ipp_train.learning.experiments import recipe_table
+
+    def study(cycles, seeds, reward):
+        return {'preset': {'cycles': cycles}, 'across_seeds': [
+            {'scenario': 'strip', 'encoder': 'ae', 'seeds': seeds, 'final_team_reward': reward}]}
+    table = recipe_table([study(80, [0, 1, 2], 0.1), study(1300, [0], 0.5), study(1300, [0, 1, 2], 0.36),
+                          study(1300, [0, 1], 0.4)], ('strip',), ('ae', 'none'))
+    lines = table.splitlines()
+    assert lines[0] == '| scenario | encoder | 80 cycles | 1,300 cycles | paper |'
+    assert lines[2] == '| strip | ae | +0.100 | +0.360 | ~0.35 |'     # the 3-seed study, not the later 2-seed one
+    assert lines[3] == '| strip | none | not run yet | not run yet | ~0.25 |'
+    assert recipe_table([study(1300, [0, 1], 0.4)], ('strip',), ('ae',)).splitlines()[2] == \
+        '| strip | ae | not run yet | ~0.35 |'

@@ -48,6 +48,8 @@ from uav_ipp_train.learning.evaluation import fly_policies, paired_comparisons, 
 from uav_ipp_train.learning.training import Trainer, read_checkpoint
 
 ENCODERS = ('none', 'pca', 'ae')
+# the paper's final training reward in its scenario 1 (strip), Figure 10; it gives no figures for the others
+PAPER_FINAL_REWARD = {('strip', 'none'): '~0.25', ('strip', 'pca'): '~0.30', ('strip', 'ae'): '~0.35'}
 CURVES = (('team_reward', 'team reward per step'), ('mean_q', 'mean Q of the taken actions'),
           ('policy_entropy', 'policy entropy (nats)'))
 COST_COLUMNS = ('collect_s', 'update_s')
@@ -213,6 +215,34 @@ def markdown_seed_table(rows: list[dict], figures: Sequence[str], key: str = 'en
             cells.append(f'{mean:+.3f}' if np.isnan(half) else f'{mean:+.3f} [{mean - half:+.3f}, {mean + half:+.3f}]')
         name = row[key] if not extra else f"{row[key]} - {row['reference']}"
         lines.append(f"| {row['scenario']} | {name} | {len(row['seeds'])} | " + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
+def recipe_table(studies: Sequence[dict], scenarios: Sequence[str], encoders: Sequence[str],
+                 min_seeds: int = 3) -> str:
+    """Every (scenario, encoder) cell's final team reward at each recipe, one column per recipe (the
+    studies' preset cycles), beside the paper's figure. ``studies`` are loaded ``evaluation.json`` files;
+    per cell and recipe the across-seeds row with the most seeds is taken, and one with fewer than
+    ``min_seeds`` reads 'not run yet'."""
+    best: dict[tuple[str, str, int], dict] = {}
+    for study in studies:
+        cycles = study['preset']['cycles']
+        for row in study.get('across_seeds', []):
+            key = (row['scenario'], row['encoder'], cycles)
+            if key not in best or len(row['seeds']) > len(best[key]['seeds']):
+                best[key] = row
+    recipes = sorted({cycles for _, _, cycles in best})
+    lines = ['| scenario | encoder | ' + ' | '.join(f'{c:,} cycles' for c in recipes) + ' | paper |',
+             '|' + '---|' * (3 + len(recipes))]
+    for scenario in scenarios:
+        for encoder in encoders:
+            cells = []
+            for cycles in recipes:
+                row = best.get((scenario, encoder, cycles))
+                cells.append(f"{row['final_team_reward']:+.3f}" if row and len(row['seeds']) >= min_seeds
+                             else 'not run yet')
+            lines.append(f'| {scenario} | {encoder} | ' + ' | '.join(cells)
+                         + f" | {PAPER_FINAL_REWARD.get((scenario, encoder), '')} |")
     return '\n'.join(lines) + '\n'
 
 

@@ -1,0 +1,50 @@
+"""`recipe_table`: the final training reward of every grid cell at every recipe, from the studies' records.
+
+Reads every ``evaluation.json`` under the given folders (as `experiments` writes them) and prints
+`experiments.recipe_table`: docs/experiments/README.md's "At a glance" table, which a test checks against
+the committed records.
+
+    recipe_table docs/experiments
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from uav_ipp_sim.terrain import GENERATED_SCENARIOS
+from uav_ipp_train.learning.experiments import recipe_table
+
+GRID_ENCODERS = ('none', 'pca', 'ae', 'uae')
+
+
+def studies_under(folders: list[Path]) -> list[dict]:
+    """Every experiments study (an ``evaluation.json`` with across-seeds rows) under ``folders``, sorted by path."""
+    studies = []
+    for path in sorted(p for folder in folders for p in folder.rglob('evaluation.json')):
+        record = json.loads(path.read_text())
+        if isinstance(record, dict) and record.get('across_seeds'):
+            studies.append(record)
+    return studies
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog='recipe_table', description=__doc__.splitlines()[0])
+    parser.add_argument('folders', nargs='+', type=Path, help='folders searched for evaluation.json')
+    parser.add_argument('--min-seeds', type=int, default=3, help="fewer seeds than this read 'not run yet'")
+    args = parser.parse_args(argv)
+    missing = [str(f) for f in args.folders if not f.is_dir()]
+    if missing:
+        parser.error(f"not a folder: {', '.join(missing)}")
+    studies = studies_under(args.folders)
+    if not studies:
+        print(f"recipe_table: no evaluation.json with across-seeds rows under {', '.join(map(str, args.folders))}",
+              file=sys.stderr)
+        return 1
+    sys.stdout.write(recipe_table(studies, GENERATED_SCENARIOS, GRID_ENCODERS, args.min_seeds))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
