@@ -172,4 +172,4 @@ def test_recipe_table_takes_each_cells_widest_study():
     assert lines[2] == '| strip | ae | +0.100 | +0.360 | ~0.35 |'     # the 3-seed study, not the later 2-seed one
     assert lines[3] == '| strip | none | not run yet | not run yet | ~0.25 |'
     assert recipe_table([study(1300, [0, 1], 0.4)], ('strip',), ('ae',)).splitlines()[2] == \
-        '| strip | ae | not run yet | ~0.35 |'
+        '| strip | ae | +0.400 (2 seeds) | ~0.35 |'

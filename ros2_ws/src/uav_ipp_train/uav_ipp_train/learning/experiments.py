@@ -222,8 +222,8 @@ def recipe_table(studies: Sequence[dict], scenarios: Sequence[str], encoders: Se
                  min_seeds: int = 3) -> str:
     """Every (scenario, encoder) cell's final team reward at each recipe, one column per recipe (the
     studies' preset cycles), beside the paper's figure. ``studies`` are loaded ``evaluation.json`` files;
-    per cell and recipe the across-seeds row with the most seeds is taken, and one with fewer than
-    ``min_seeds`` reads 'not run yet'."""
+    per cell and recipe the across-seeds row with the most seeds is taken; one with fewer than ``min_seeds``
+    says how many it has, and a cell no study has reads 'not run yet'."""
     best: dict[tuple[str, str, int], dict] = {}
     for study in studies:
         cycles = study['preset']['cycles']
@@ -239,8 +239,12 @@ def recipe_table(studies: Sequence[dict], scenarios: Sequence[str], encoders: Se
             cells = []
             for cycles in recipes:
                 row = best.get((scenario, encoder, cycles))
-                cells.append(f"{row['final_team_reward']:+.3f}" if row and len(row['seeds']) >= min_seeds
-                             else 'not run yet')
+                if row is None:
+                    cells.append('not run yet')
+                    continue
+                n = len(row['seeds'])
+                cells.append(f"{row['final_team_reward']:+.3f}" + ('' if n >= min_seeds else
+                                                                   f" ({n} seed{'s' * (n > 1)})"))
             lines.append(f'| {scenario} | {encoder} | ' + ' | '.join(cells)
                          + f" | {PAPER_FINAL_REWARD.get((scenario, encoder), '')} |")
     return '\n'.join(lines) + '\n'

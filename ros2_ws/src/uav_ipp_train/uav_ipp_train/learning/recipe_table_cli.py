@@ -32,7 +32,7 @@ def studies_under(folders: list[Path]) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='recipe_table', description=__doc__.splitlines()[0])
     parser.add_argument('folders', nargs='+', type=Path, help='folders searched for evaluation.json')
-    parser.add_argument('--min-seeds', type=int, default=3, help="fewer seeds than this read 'not run yet'")
+    parser.add_argument('--min-seeds', type=int, default=3, help='a cell with fewer seeds says how many it has')
     args = parser.parse_args(argv)
     missing = [str(f) for f in args.folders if not f.is_dir()]
     if missing:
