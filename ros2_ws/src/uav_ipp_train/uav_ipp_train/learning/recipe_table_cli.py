@@ -13,11 +13,10 @@ import json
 import sys
 from pathlib import Path
 
+from uav_ipp_agent.encoders import ENCODER_KINDS
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS
 from uav_ipp_train.cli_args import positive_int
 from uav_ipp_train.learning.experiments import recipe_table
-
-GRID_ENCODERS = ('none', 'pca', 'ae', 'uae')
 
 
 def studies_under(folders: list[Path]) -> list[dict]:
@@ -53,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recipe_table: no evaluation.json with across-seeds rows under {', '.join(map(str, args.folders))}",
               file=sys.stderr)
         return 1
-    sys.stdout.write(recipe_table(studies, GENERATED_SCENARIOS, GRID_ENCODERS, args.min_seeds))
+    sys.stdout.write(recipe_table(studies, GENERATED_SCENARIOS, ENCODER_KINDS, args.min_seeds))
     return 0
 
 
