@@ -7,10 +7,20 @@ import numpy as np
 import pytest
 
 from uav_ipp_agent.actor import ActorPolicy
+from uav_ipp_agent.encoders import ENCODER_KINDS
 from uav_ipp_agent.mission import MissionConfig
 from uav_ipp_train.adr.encoder_auto import CHOICE_FILE, choose_training_encoder
-from uav_ipp_train.adr.encoder_selection import SelectionRule, select_encoder
-from uav_ipp_train.learning.training import PRESETS, Trainer
+from uav_ipp_train.adr.encoder_selection import ENCODER_COST_ORDER, SelectionRule, select_encoder
+from uav_ipp_train.learning import experiments_cli, train_cli
+from uav_ipp_train.learning.training import PRESETS, TRAIN_ENCODER_CHOICES, Trainer
+
+
+def test_every_list_of_encoder_kinds_is_the_encoders_own():
+    assert sorted(ENCODER_COST_ORDER) == sorted(ENCODER_KINDS)
+    assert TRAIN_ENCODER_CHOICES == ENCODER_KINDS + ('auto',)
+    for parser, flag in ((train_cli.build_parser(), '--encoder'), (experiments_cli.build_parser(), '--encoders')):
+        action = next(a for a in parser._actions if flag in a.option_strings)
+        assert tuple(action.choices) == (TRAIN_ENCODER_CHOICES if flag == '--encoder' else ENCODER_KINDS)
 
 
 def small_mission():

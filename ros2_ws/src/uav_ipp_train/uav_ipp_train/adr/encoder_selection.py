@@ -54,6 +54,7 @@ from uav_ipp_train.adr.encoder_fitting import (
     resolve_preset,
 )
 
+# ENCODER_KINDS, cheapest first: the rule picks the first kind whose held-out error is within the threshold.
 ENCODER_COST_ORDER = ('none', 'pca', 'ae', 'uae')
 
 

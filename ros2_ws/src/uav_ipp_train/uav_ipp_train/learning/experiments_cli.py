@@ -10,7 +10,7 @@ from pathlib import Path
 
 from uav_ipp_agent.actor import file_sha256
 from uav_ipp_agent.atomic_files import atomic_write
-from uav_ipp_agent.encoders import library_versions
+from uav_ipp_agent.encoders import ENCODER_KINDS, library_versions
 from uav_ipp_agent.mission import MissionConfigError, load_mission
 from uav_ipp_sim.terrain import PAPER_SCENARIOS, SCENARIOS
 from uav_ipp_train.adr.encoder_fitting import PRESETS as FIT_PRESETS
@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help='training cycles per run (default: the preset\'s); a larger value than a finished '
                              'run\'s extends it (experiments.train_run)')
     parser.add_argument('--scenarios', nargs='+', default=list(PAPER_SCENARIOS), choices=tuple(SCENARIOS))
-    parser.add_argument('--encoders', nargs='+', default=list(ENCODERS), choices=('none', 'pca', 'ae', 'uae'))
+    parser.add_argument('--encoders', nargs='+', default=list(ENCODERS), choices=ENCODER_KINDS)
     parser.add_argument('--mission', help='mission YAML (default: the packaged paper setup)')
     parser.add_argument('--encoder-dir', help='reuse {kind}_{scenario}.npz artifacts from this folder')
     parser.add_argument('--collect-missions', type=positive_int, default=300,

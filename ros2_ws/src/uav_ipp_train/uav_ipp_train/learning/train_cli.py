@@ -23,7 +23,7 @@ from uav_ipp_agent.encoders import EncoderArtifactError
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_sim.terrain import SCENARIOS
 from uav_ipp_train.cli_args import nonnegative_float, nonnegative_int, positive_float, positive_int
-from uav_ipp_train.learning.training import PRESETS, CheckpointError, Trainer
+from uav_ipp_train.learning.training import PRESETS, TRAIN_ENCODER_CHOICES, CheckpointError, Trainer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     group = parser.add_argument_group('overrides of the preset')
     group.add_argument('--mission', dest='mission_path', help='mission YAML (default: the packaged paper setup)')
     group.add_argument('--scenarios', nargs='+', choices=tuple(SCENARIOS))
-    group.add_argument('--encoder', choices=('none', 'pca', 'ae', 'uae', 'auto'),
+    group.add_argument('--encoder', choices=TRAIN_ENCODER_CHOICES,
                        help='auto: measure the scenarios\' map complexity, apply the selection rule (docs/adr.md) and '
                             'fly the encoder it picks; the choice and its evidence go into the run folder '
                             '(encoder_choice.json) and every exported policy')

@@ -79,7 +79,7 @@ from uav_ipp_agent.actor import (
     save_policy,
 )
 from uav_ipp_agent.atomic_files import atomic_write
-from uav_ipp_agent.encoders import library_versions, load_encoder
+from uav_ipp_agent.encoders import ENCODER_KINDS, library_versions, load_encoder
 from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS, PlanningGrid
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
@@ -99,6 +99,8 @@ CHECKPOINT_FORMAT_VERSION = 1
 # 'quality' = F1 - ROI entropy weighs the two map metrics of the evaluation table alike.
 EVAL_METRICS = {'roi_entropy': 'min', 'f1': 'max', 'return': 'max', 'quality': 'max'}
 LEARNERS = ('coma', 'mappo')
+# 'auto' measures the scenarios and applies select_encoder's rule (adr/encoder_auto.py).
+TRAIN_ENCODER_CHOICES = ENCODER_KINDS + ('auto',)
 
 
 class CheckpointError(ValueError):
@@ -144,8 +146,8 @@ class TrainConfig:
     encode_chunk: int = 256                # UAVs per encoder call
 
     def __post_init__(self):
-        if self.encoder not in ('none', 'pca', 'ae', 'uae', 'auto'):
-            raise ValueError(f'encoder must be none, pca, ae, uae or auto, got {self.encoder!r}')
+        if self.encoder not in TRAIN_ENCODER_CHOICES:
+            raise ValueError(f'encoder must be one of {TRAIN_ENCODER_CHOICES}, got {self.encoder!r}')
         if self.encoder not in ('none', 'auto') and not self.encoder_path:
             raise ValueError(f'encoder {self.encoder!r} needs encoder_path (an artifact from fit_encoder)')
         if not self.scenarios or self.n_envs < len(self.scenarios):
