@@ -229,12 +229,12 @@ def _prefetch_intrinsic(for_write: bool):
 
 # The maps are far larger than the caches and a footprint row (57 to 171 cells) is too short for the
 # hardware prefetcher to ramp up, so the kernel asks for the rows it will update next.
-_prefetch_for_write = _prefetch_intrinsic(True)
-_prefetch_for_read = _prefetch_intrinsic(False)
+prefetch_for_write = _prefetch_intrinsic(True)
+prefetch_for_read = _prefetch_intrinsic(False)
 
 
 @numba.njit(cache=True, inline='always')
-def _prefetch_row(prefetch, row):
+def prefetch_row(prefetch, row):
     """Prefetch every 64-byte line of a 1-D float32 row."""
     for j in range(0, row.shape[0], 16):
         prefetch(row, j)
@@ -298,9 +298,9 @@ def _update_rows(logodds, pooled, totals, interest, map_interest, row_block, col
             previous_pixel_row = pr
         row = logodds[m, r, col0:col0 + n_cols]
         if i + _PREFETCH_ROWS < n_rows:
-            _prefetch_row(_prefetch_for_write, logodds[m, r + _PREFETCH_ROWS, col0:col0 + n_cols])
+            prefetch_row(prefetch_for_write, logodds[m, r + _PREFETCH_ROWS, col0:col0 + n_cols])
             if slot >= 0:
-                _prefetch_row(_prefetch_for_read, interest[slot, r + _PREFETCH_ROWS, col0:col0 + n_cols])
+                prefetch_row(prefetch_for_read, interest[slot, r + _PREFETCH_ROWS, col0:col0 + n_cols])
         if slot >= 0:
             interest_row = interest[slot, r, col0:col0 + n_cols]
             for j in range(n_cols):

@@ -30,6 +30,8 @@ from .belief import (
     class_weights,
     entropy_bits,
     logodds_tables,
+    prefetch_for_read,
+    prefetch_row,
     probability,
     run_kernel,
     serial_and_parallel,
@@ -157,10 +159,18 @@ class LawnmowerPlanner:
 
 # ---- greedy expected information gain ---------------------------------------------------------
 
+# Rows ahead of the one being summed that the kernel asks the CPU to fetch: a footprint row (28 to 171 cells)
+# is too short for the hardware prefetcher, and the maps of a batch are far larger than the caches
+# (measured, bench_env E = 64: the footprint sums 1.6x faster; 3 rows beat 1, 2, 4 and 6).
+_PREFETCH_ROWS = 3
+
+
 @numba.njit(cache=True, nogil=True)
 def _footprint_gain(logodds, gain, offset, inv_step, row0, row1, col0, col1, excluded):
     """Sum of gain[table index of cell] over the rectangle, skipping cells in any excluded
-    rectangle (k, 4) = (row0, row1, col0, col1)."""
+    rectangle (k, 4) = (row0, row1, col0, col1). One float64 sum, row by row, each row in column order."""
+    if excluded.shape[0] == 0:
+        return _rectangle_gain(logodds, gain, offset, inv_step, row0, row1, col0, col1)
     total = 0.0
     n_ex = excluded.shape[0]
     for r in range(row0, row1):
@@ -172,6 +182,20 @@ def _footprint_gain(logodds, gain, offset, inv_step, row0, row1, col0, col1, exc
                     break
             if not skip:
                 total += gain[table_index(logodds[r, c], offset, inv_step)]
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _rectangle_gain(logodds, gain, offset, inv_step, row0, row1, col0, col1):
+    """`_footprint_gain` without exclusions: the same sum in the same order, with the next rows prefetched."""
+    total = 0.0
+    n_cols = col1 - col0
+    for r in range(row0, row1):
+        if r + _PREFETCH_ROWS < row1:
+            prefetch_row(prefetch_for_read, logodds[r + _PREFETCH_ROWS, col0:col1])
+        row = logodds[r, col0:col1]
+        for j in range(n_cols):  # from 0 on a slice: no negative-index wraparound code in the loop
+            total += gain[table_index(row[j], offset, inv_step)]
     return total
 
 
