@@ -145,3 +145,37 @@ def test_weighted_greedy_is_a_named_planner_on_the_weighted_objective():
     planner = make_planner('greedy_weighted', CONFIG)
     assert planner.name == 'greedy_weighted' and planner.gains.objective == 'weighted_entropy'
     assert make_planner('greedy', CONFIG).gains.objective == 'entropy'
+
+
+def test_footprint_sums_add_cell_by_cell_in_row_major_order():
+    """The lookahead planes and the greedy gains are one float64 sum per footprint, added cell by cell, row by row;
+    the prefetching fast path (no exclusions) and the path that tests exclusions must keep that order, or every
+    recorded run would change in its last bits. np.cumsum adds sequentially, so its last entry is that sum.
+
+    On a map of uniform random log-odds these sums are exact (no rounding), so any order would pass: the map mixes
+    cells of large gain with cells of gain below 4e-6 (confident cells, 5 m table), where adding in another order
+    (per-row partial sums, say) changes most of the 20 sums."""
+    from uav_ipp_agent import planners
+    from uav_ipp_agent.belief import logodds_tables, table_grid
+
+    rng = np.random.default_rng(11)
+    clip = float(np.float32(CONFIG.belief.logodds_clip))
+    tables, grid = logodds_tables(clip), table_grid(clip)
+    gain = expected_gain_table(grid, CONFIG.camera.accuracy[0], clip, weighted=True)
+    tiny = np.flatnonzero((np.abs(gain) > 0) & (np.abs(gain) < 4e-6))
+    large = np.flatnonzero(np.abs(gain) > 0.3)
+    assert tiny.size and large.size
+    size = CONFIG.grid_size
+    entries = np.where(rng.random((size, size)) < 0.5, rng.choice(tiny, (size, size)), rng.choice(large, (size, size)))
+    logodds = grid[entries].astype(np.float32)
+    index = ((logodds + tables.offset) * tables.inv_step + np.float32(0.5)).astype(np.int64)
+    assert (index == entries).all()
+    nothing = np.array([[0, 0, 0, 0]], np.int64)   # an empty rectangle: the exclusion-testing path, excluding none
+    for _ in range(20):
+        r0, c0 = rng.integers(0, size - 1, 2)
+        r1, c1 = rng.integers(r0 + 1, size + 1), rng.integers(c0 + 1, size + 1)
+        sequential = np.cumsum(gain[index[r0:r1, c0:c1]].astype(np.float64).ravel())[-1]
+        fast = planners._footprint_gain(logodds, gain, tables.offset, tables.inv_step, r0, r1, c0, c1,
+                                        np.zeros((0, 4), np.int64))
+        tested = planners._footprint_gain(logodds, gain, tables.offset, tables.inv_step, r0, r1, c0, c1, nothing)
+        assert fast == sequential and tested == sequential, (r0, r1, c0, c1)
