@@ -11,12 +11,16 @@
   The full-resolution path the encoders had before (features.map_channels, then the encoder's own
   downsampling) is timed beside it as `map_channels` / `decision_<kind>_full_resolution`.
 * Targets (issue 15): cycle <= 1.25 x none, decision <= 1 ms p50, peak RSS <= 500 MiB, for every encoder.
+* The machine is shared, and one process per encoder sees only its own stretch of it (measured, 3 cycles, one
+  process each: ae 1.05x to 1.76x none over five runs of the same code). So the encoders run ``--rounds`` times in
+  turn and each keeps its fastest round (the least disturbed one), with every round's cycle time beside it;
+  peak RSS is the largest over the rounds.
 
 The pca / ae artifacts here are *unfitted* (random orthonormal components, an untrained autoencoder of the
 fitted architecture): their compute cost does not depend on the weights, and the benchmark must not depend
 on a fitted model being present. Prints a table and writes ``bench-results/training.json``.
 
-    source scripts/env.sh && python bench/bench_training.py [--cycles 3] [--decisions 200] [--n-envs 10 30]
+    source scripts/env.sh && python bench/bench_training.py [--cycles 3] [--rounds 2] [--decisions 200] [--n-envs 10 30]
 """
 from __future__ import annotations
 
@@ -81,6 +85,23 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
                'team_steps_per_cycle': team_steps, 'agent_samples_per_cycle': team_steps * trainer.n_agents,
                'cycles_timed': cycles, 'n_envs': config.n_envs, 'workers': workers,
                'peak_rss_mib': proc_status_mib('VmHWM'), 'largest_mission_worker_peak_rss_mib': worker_peak})
+
+
+def fastest_rounds(encoder_paths: dict, run_dir: Path, label: str, rounds: int, cycles: int, n_envs: int | None,
+                   workers: int = 1) -> dict:
+    """Every encoder timed `rounds` times, in turn (none, pca, ae, none, ...): per encoder its fastest round's figures,
+    every round's cycle seconds, and the largest peak RSS of its rounds."""
+    runs = {kind: [] for kind in encoder_paths}
+    for r in range(rounds):
+        for kind, path in encoder_paths.items():
+            runs[kind].append(run_training(kind, path, run_dir / f'run-{kind}-{label}-r{r}', cycles, n_envs, workers))
+    best = {}
+    for kind, rows in runs.items():
+        best[kind] = dict(min(rows, key=lambda row: row['cycle_s']))
+        best[kind]['rounds_cycle_s'] = [row['cycle_s'] for row in rows]
+        for key in ('peak_rss_mib', 'largest_mission_worker_peak_rss_mib'):
+            best[kind][key] = max(row[key] for row in rows)
+    return best
 
 
 def run_training(kind: str, encoder_path: Path | None, run_dir: Path, cycles: int, n_envs: int | None = None,
@@ -184,6 +205,8 @@ def decision_latency(encoder_paths: dict, repeats: int) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--cycles', type=int, default=3, help='timed training cycles per encoder (after 1 warm-up)')
+    parser.add_argument('--rounds', type=int, default=2,
+                        help='times every encoder is timed, in turn; each keeps its fastest round')
     parser.add_argument('--decisions', type=int, default=200, help='timed decisions per encoder')
     parser.add_argument('--n-envs', type=int, nargs='+', help="missions flown at once (default: the preset's); "
                         'the first value gives the main table, the others are timed beside it')
@@ -196,21 +219,20 @@ def main(argv=None) -> int:
 
     grid_size = load_mission().grid_size
     sweep = args.n_envs or [PRESETS['default'].n_envs]
-    figures: dict = {'config': {'preset': 'default', 'cycles': args.cycles, 'decisions': args.decisions,
+    figures: dict = {'config': {'preset': 'default', 'cycles': args.cycles, 'rounds': args.rounds,
+                                'decisions': args.decisions,
                                 'train_threads': 2, 'decision_threads': 1, 'n_envs': sweep},
                      'encoders': {}, 'by_n_envs': {}}
     with tempfile.TemporaryDirectory(prefix='bench-training-') as tmp:
         tmp = Path(tmp)
         paths = {kind: make_encoder_artifact(kind, tmp / f'{kind}.npz', grid_size) for kind in ENCODERS}
         for n_envs in sweep:    # encoders interleaved within one n_envs, so each ratio is from the same stretch
-            figures['by_n_envs'][str(n_envs)] = {
-                kind: run_training(kind, paths[kind], tmp / f'run-{kind}-{n_envs}', args.cycles, n_envs)
-                for kind in ENCODERS}
+            figures['by_n_envs'][str(n_envs)] = fastest_rounds(paths, tmp, str(n_envs), args.rounds, args.cycles,
+                                                               n_envs)
         figures['encoders'] = figures['by_n_envs'][str(sweep[0])]
         figures['by_workers'] = {}
         for workers in args.workers:
-            runs = {kind: run_training(kind, paths[kind], tmp / f'run-{kind}-w{workers}', args.cycles, sweep[0],
-                                       workers) for kind in ENCODERS}
+            runs = fastest_rounds(paths, tmp, f'w{workers}', args.rounds, args.cycles, sweep[0], workers)
             for kind in ENCODERS:
                 runs[kind]['cycle_time_vs_in_process'] = runs[kind]['cycle_s'] / figures['encoders'][kind]['cycle_s']
                 runs[kind]['collect_time_vs_in_process'] = (runs[kind]['collect_s']
@@ -240,7 +262,8 @@ def main(argv=None) -> int:
             e = runs[kind]
             print(f"{kind:8} {e['n_envs']:6d} {e['cycle_s']:8.2f} {e['collect_s']:9.2f} {e['update_s']:9.2f} "
                   f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
-                  f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}")
+                  f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}  "
+                  f"(rounds: {', '.join(f'{c:.2f}' for c in e['rounds_cycle_s'])} s)")
     for workers, runs in figures['by_workers'].items():
         for kind in ENCODERS:
             e = runs[kind]
