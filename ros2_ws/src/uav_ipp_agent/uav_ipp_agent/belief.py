@@ -519,6 +519,8 @@ def _footprint_area_channels(logodds, threshold, area, cumulative, rects, n_rect
         run_acc = np.zeros(n)                                      # per cell, summed over a run of equal-weight rows
         row_acc = np.zeros(size)
         for r in range(r0, r1):
+            if r + _PREFETCH_ROWS < r1:
+                prefetch_row(prefetch_for_read, logodds[r + _PREFETCH_ROWS, c0:c1])
             row = logodds[r, c0:c1]
             for j in range(n):                                     # vectorizes: no scatter in this loop
                 l = row[j]
@@ -559,16 +561,15 @@ def _footprint_area_channels(logodds, threshold, area, cumulative, rects, n_rect
                     out[1, i, j] += w_row * (cumulative[cb, j] - cumulative[ca, j])
 
 
-@numba.njit(cache=True, nogil=True)
-def _area_channels_batch(logodds, threshold, area_grid, area, cumulative, maps, own_bounds, team_bounds, team_known,
-                         out):
+def _area_channels_batch_impl(logodds, threshold, area_grid, area, cumulative, maps, own_bounds, team_bounds,
+                              team_known, out):
     """out[k] (4, S, S) float32 = the area channels of map maps[k] with its footprint rectangles: own_bounds[k]
     first, then the known teammates' team_bounds[k] in index order. P and w H from the kept area grid, the
-    footprint channels computed here."""
-    footprint = np.empty((2, out.shape[2], out.shape[3]))
-    rects = np.empty((team_bounds.shape[1] + 1, 4), dtype=np.int64)
-    for k in range(maps.shape[0]):
+    footprint channels computed here. Each k is independent, so the parallel build gives the same arrays."""
+    for k in numba.prange(maps.shape[0]):
         m = maps[k]
+        footprint = np.empty((2, out.shape[2], out.shape[3]))
+        rects = np.empty((team_bounds.shape[1] + 1, 4), dtype=np.int64)
         rects[0] = own_bounds[k]
         n_rects = 1
         for j in range(team_bounds.shape[1]):
@@ -580,6 +581,11 @@ def _area_channels_batch(logodds, threshold, area_grid, area, cumulative, maps, 
         out[k, 1] = area_grid[m, 1]
         out[k, 2] = footprint[0]
         out[k, 3] = footprint[1]
+
+
+_area_channels_batch_serial, _area_channels_batch_parallel = serial_and_parallel(_area_channels_batch_impl)
+# Below this many UAVs a batch runs on one thread (an agent node decides for one).
+_AREA_PARALLEL_MIN_MAPS = 8
 
 
 def _fill_maps_impl(logodds, maps, value):
@@ -812,8 +818,9 @@ class BeliefStack:
         bounds = np.ascontiguousarray(team_bounds, dtype=np.int64).reshape(maps.shape[0], -1, 4)
         own = np.ascontiguousarray(own_bounds, dtype=np.int64).reshape(-1, 4)
         out = np.empty((maps.shape[0], 4, self.area_size, self.area_size), dtype=np.float32)
-        _area_channels_batch(self.logodds, _WEIGHT_THRESHOLD32, self.area, self.area_rows, self.area_cumulative, maps,
-                             own, bounds, known, out)
+        run_kernel(_area_channels_batch_serial, _area_channels_batch_parallel,
+                   maps.shape[0] >= _AREA_PARALLEL_MIN_MAPS, self.logodds, _WEIGHT_THRESHOLD32, self.area,
+                   self.area_rows, self.area_cumulative, maps, own, bounds, known, out)
         return out
 
     def pooled_mean(self, m: int | None = None) -> np.ndarray:

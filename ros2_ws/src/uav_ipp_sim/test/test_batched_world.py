@@ -133,6 +133,7 @@ def test_the_serial_and_parallel_builds_of_a_kernel_never_share_a_cache_entry():
 
     pairs = [(belief._apply_grouped_serial, belief._apply_grouped_parallel),
              (belief._fill_maps_serial, belief._fill_maps_parallel),
+             (belief._area_channels_batch_serial, belief._area_channels_batch_parallel),
              (planners._action_gains_serial, planners._action_gains_parallel),
              (sensor._pixel_truth_serial, sensor._pixel_truth_parallel),
              (sensor._classify_serial, sensor._classify_parallel)]

@@ -59,6 +59,24 @@ def test_switching_on_late_recomputes_and_a_reset_is_followed():
         np.testing.assert_allclose(again[2, agent], full_path(fresh, 2, agent), rtol=0, atol=2e-6)
 
 
+def test_a_batch_of_encoder_inputs_on_threads_equals_one_uav_at_a_time():
+    """12 UAVs take the parallel build (with more than one numba thread), one UAV the serial one: the same bits."""
+    import numba
+
+    missions = flown_missions(6, seed=1, n_envs=3)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+    try:
+        batch = missions.encoder_inputs(SIZE)
+    finally:
+        numba.set_num_threads(threads)
+    for env in range(missions.n_envs):
+        for agent in range(missions.n_agents):
+            one = missions.stack.area_channels(missions.agent_maps[env, agent], missions.bounds[env, agent],
+                                               missions.bounds[env], missions.links[env, agent])
+            np.testing.assert_array_equal(batch[env, agent], one)
+
+
 def test_area_weights_are_the_area_matrix_and_parallel_equals_serial():
     for n_in, n_out in ((493, 32), (120, 8), (64, 64)):
         matrix, weights = area_matrix(n_in, n_out), area_weights(n_in, n_out)
