@@ -44,3 +44,26 @@ def test_one_pass_metrics_equal_the_numpy_definitions_on_flown_maps_on_any_threa
         numba.set_num_threads(previous)
     with pytest.raises(ValueError, match='shapes'):
         mission_metrics(logodds, truth[:-1], interest, seen)
+
+
+def test_the_kernels_table_of_p_and_h_never_changes_a_row():
+    """Each block of rows keeps (p, H) of the log-odds values it met (metrics._map_sums_impl): a row's sums are the
+    same bits as that row summed alone, with a fresh table, on a flown map (few distinct values: mostly lookups) and
+    on a random one (a new value nearly every cell: slots replaced all the time), float32 and float64."""
+    from uav_ipp_sim.metrics import map_row_sums
+
+    missions = BatchedMissions(load_mission(), 1)
+    missions.reset([5])
+    rng = np.random.default_rng(8)
+    for _ in range(6):
+        masks = missions.action_masks()
+        missions.step(np.argmax(rng.random(masks.shape) * masks, axis=-1))
+    truth, interest, seen = missions.truth[0], missions.stack.interest[0], missions.seen[0]
+    flown = missions.global_logodds(0).copy()
+    random = rng.uniform(-9.21, 9.21, flown.shape).astype(np.float32)
+    assert len(np.unique(flown)) < 1000 < len(np.unique(random))
+    for logodds in (flown, random, random.astype(np.float64)):
+        rows = map_row_sums(logodds, truth, interest, seen)
+        for r in rng.choice(logodds.shape[0], 12, replace=False):
+            alone = map_row_sums(logodds[r:r + 1], truth[r:r + 1], interest[r:r + 1], seen[r:r + 1])[0]
+            np.testing.assert_array_equal(rows[r], alone)
