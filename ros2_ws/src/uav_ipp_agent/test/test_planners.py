@@ -179,3 +179,23 @@ def test_footprint_sums_add_cell_by_cell_in_row_major_order():
                                         np.zeros((0, 4), np.int64))
         tested = planners._footprint_gain(logodds, gain, tables.offset, tables.inv_step, r0, r1, c0, c1, nothing)
         assert fast == sequential and tested == sequential, (r0, r1, c0, c1)
+
+
+def test_one_set_of_gain_tables_serves_every_seed_of_a_mission():
+    """LookaheadGains.shared: the deciders of an evaluation (one per UAV per mission seed) share one read-only
+    instance; another camera gets its own, and the shared one gains what a fresh one gains."""
+    from dataclasses import replace
+
+    from uav_ipp_agent.planners import LookaheadGains
+
+    shared = LookaheadGains.shared(CONFIG.replace(seed=3))
+    assert LookaheadGains.shared(CONFIG.replace(seed=4)) is shared
+    assert LookaheadGains.shared(CONFIG.replace(seed=3), 'entropy') is not shared
+    other_camera = CONFIG.replace(camera=replace(CONFIG.camera, accuracy=(0.9, 0.8, 0.7)))
+    assert LookaheadGains.shared(other_camera) is not shared
+    assert not (shared._gain.flags.writeable or shared._bounds_at.flags.writeable)
+    logodds = np.random.default_rng(2).uniform(-3, 3, PRIOR.shape).astype(np.float32)
+    mask = np.ones(6, bool)
+    np.testing.assert_array_equal(shared.single(logodds, (4, 6, 1), mask),
+                                  LookaheadGains(CONFIG).single(logodds, (4, 6, 1), mask))
+    assert make_planner('greedy', CONFIG.replace(seed=9)).gains is make_planner('greedy', CONFIG).gains

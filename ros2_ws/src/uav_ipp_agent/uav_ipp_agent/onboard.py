@@ -204,7 +204,7 @@ class OnboardAgent:
         self.camera = CameraModel(config)
         self.grid = PlanningGrid(config)
         self.belief = BeliefMap(config, pool_shape=self.grid.shape)
-        self.lookahead = LookaheadGains(config)
+        self.lookahead = LookaheadGains.shared(config)
         size = getattr(decider, 'encoder_input_size', None)
         if size:  # an ADR actor: keep its encoder's input resolution up to date as measurements land
             self.belief.stack.enable_area(size)

@@ -21,6 +21,7 @@ and the env's `resolve_moves` holds the UAV.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Mapping, Protocol
 
 import numba
@@ -242,6 +243,15 @@ class LookaheadGains:
         cells = ((self.footprint_bounds[:, 1] - self.footprint_bounds[:, 0])
                  * (self.footprint_bounds[:, 3] - self.footprint_bounds[:, 2]))
         self.reference = float(np.max(cells * self._gain.max(axis=1)[nodes[:, 2]]))
+        for table in (self.footprint_bounds, self._bounds_at, self._gain):   # one instance may serve many (`shared`)
+            table.setflags(write=False)
+
+    @staticmethod
+    def shared(config: MissionConfig, objective: str = 'weighted_entropy') -> 'LookaheadGains':
+        """The one instance for `config` up to its seed, which the tables do not depend on: an evaluation's
+        deciders (one per UAV per mission, each with the mission's seed) would otherwise build the same tables
+        again, ~5 ms each (a third of a greedy evaluation's time, measured)."""
+        return _shared_lookahead_gains(config.replace(seed=0), objective)
 
     def single(self, logodds: np.ndarray, node, mask: np.ndarray, excluded_nodes=()) -> np.ndarray:
         """(6,) gains of one UAV (-inf where masked), skipping the footprints of `excluded_nodes`."""
@@ -266,6 +276,11 @@ class LookaheadGains:
     def normalized(self, logodds_stack: np.ndarray, maps, nodes, masks) -> np.ndarray:
         """(A, 6) float32 gains / `reference`: in [0, 1], 0 where masked (the actor's lookahead planes)."""
         return (self(logodds_stack, maps, nodes, masks) / self.reference).astype(np.float32)
+
+
+@lru_cache(maxsize=16)
+def _shared_lookahead_gains(config: MissionConfig, objective: str) -> LookaheadGains:
+    return LookaheadGains(config, objective)
 
 
 def _action_gains(logodds_stack, maps, nodes, masks, bounds_at, gain, offset, inv_step, excluded, out):
@@ -302,7 +317,7 @@ class GreedyInformationPlanner:
 
     def __init__(self, config: MissionConfig, rng: np.random.Generator | None = None,
                  objective: str = 'entropy'):
-        self.gains = LookaheadGains(config, objective)
+        self.gains = LookaheadGains.shared(config, objective)
 
     def reset(self, rng: np.random.Generator | None = None):
         pass
