@@ -96,4 +96,5 @@ else
   )
   mark_done build "$build_key"
 fi
+"$venv/bin/python" "$repo/scripts/clear_stale_kernel_caches.py" "$repo"
 say "ready: source scripts/env.sh to use the workspace"
