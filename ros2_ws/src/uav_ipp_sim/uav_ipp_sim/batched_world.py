@@ -120,7 +120,7 @@ class BatchedMissions:
         self.camera = CameraModel(config)
         self.sensor = CameraSensor(config)
         self.grid = PlanningGrid(config)
-        self.lookahead = LookaheadGains(config)
+        self.lookahead = LookaheadGains.shared(config)
         e, n, g = n_envs, self.n_agents, config.grid_size
         self.maps_per_env = n + 1
         self.stack = BeliefStack(config, e * (n + 1), pool_shape=self.grid.shape, n_interest_slots=e)
