@@ -19,6 +19,11 @@ Figures per (threads or workers, E):
   observation calls, with their transfer) and the total are timed;
 - memory per env of the batched form: bytes of its arrays, and the RSS growth of building + running it.
 
+`--independent N` (default 2) also runs the E missions as N independent processes of E / N missions, 1 numba
+thread each, that share nothing and are started together each episode: what N cores of this machine give for
+this work with no coordination at all, the ceiling for any way of stepping missions in parallel. Issue 15's
+5,000 team-steps/s on 2 cores divided by that scaling is the 1-thread figure it needs; both are printed.
+
     source scripts/env.sh && python bench/bench_env.py            # default, ~1-2 minutes
     python bench/bench_env.py --envs 1 16 32 64 128 --episodes 8      # more
 
@@ -30,6 +35,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import multiprocessing
 import sys
 import time
 from pathlib import Path
@@ -138,6 +144,58 @@ def run_episode(missions, timer: PartTimer | None, seeds: np.ndarray, rng) -> di
             'parts_s': parts}
 
 
+def _independent_process(conn, config, seeds, budget: int) -> None:
+    """Spawned: its own BatchedMissions of len(seeds) missions on 1 numba thread; each b'go' on `conn` (with the
+    episode's seed offset) runs one episode of random masked actions and sends back its run_episode figures."""
+    numba.set_num_threads(1)
+    missions = BatchedMissions(config, len(seeds))
+    rng = np.random.default_rng(int(seeds[0]))
+    run_episode(missions, None, seeds, rng)   # warm-up: first touch of every page
+    conn.send('ready')
+    while True:
+        offset = conn.recv()
+        if offset is None:
+            break
+        conn.send(run_episode(missions, None, seeds + offset, rng))
+
+
+class IndependentProcesses:
+    """N processes, each stepping its own share of the E missions, sharing nothing (see module doc)."""
+
+    def __init__(self, config, seeds: np.ndarray, n: int):
+        context = multiprocessing.get_context('spawn')
+        self.n_envs, self.conns, self.processes = len(seeds), [], []
+        for share in np.array_split(seeds, n):
+            parent, child = context.Pipe()
+            process = context.Process(target=_independent_process, args=(child, config, share, config.budget),
+                                      daemon=True)
+            process.start()
+            child.close()
+            self.conns.append(parent)
+            self.processes.append(process)
+        for conn in self.conns:
+            if conn.recv() != 'ready':
+                raise RuntimeError('an independent process did not start')
+
+    def run_episode(self, offset: int) -> dict:
+        """One episode in every process at once: the slowest one's wall time is the episode's."""
+        for conn in self.conns:
+            conn.send(int(offset))
+        samples = [conn.recv() for conn in self.conns]
+        slowest = max(samples, key=lambda sample: sample['steps_s'])
+        return {'steps_s': slowest['steps_s'], 'reset_s': max(sample['reset_s'] for sample in samples),
+                'cpu_s': sum(sample['cpu_s'] for sample in samples), 'policy_s': slowest['policy_s'],
+                'parts_s': dict.fromkeys(PARTS, float('nan'))}
+
+    def close(self) -> None:
+        for conn in self.conns:
+            conn.send(None)
+        for process in self.processes:
+            process.join(timeout=30)
+            if process.is_alive():
+                process.kill()
+
+
 def summarize(n_envs: int, budget: int, samples: list[dict]) -> dict:
     """Figures of one (threads, E) from its episodes: the fastest episode (least disturbed by other
     load on the machine) and the median one."""
@@ -161,10 +219,11 @@ def summarize(n_envs: int, budget: int, samples: list[dict]) -> dict:
     }
 
 
-def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: int, seed: int) -> list[dict]:
-    """Every thread count (one process) and every worker count (`MissionWorkers`, 1 numba thread each) on
-    the same E missions, in alternating episodes so that the machine's load affects them alike; plus the
-    memory of the batched form."""
+def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: int, seed: int,
+                   independent: int = 0) -> list[dict]:
+    """Every thread count (one process), every worker count (`MissionWorkers`, 1 numba thread each) and
+    `independent` processes (module doc) on the same E missions, in alternating episodes so that the machine's
+    load affects them alike; plus the memory of the batched form."""
     gc.collect()
     rss_before = rss_bytes()
     missions = BatchedMissions(config, n_envs)
@@ -181,7 +240,9 @@ def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: 
     pools = {w: MissionWorkers([(config, n_envs)], w) for w in worker_counts if w <= n_envs}
     for pool in pools.values():
         run_episode(pool.world(0), None, seeds, rng)
+    alone = IndependentProcesses(config, seeds, independent) if 2 <= independent <= n_envs else None
     runs = [('threads', threads) for threads in thread_counts] + [('workers', w) for w in pools]
+    runs += [('independent', independent)] if alone is not None else []
     samples = {run: [] for run in runs}
     try:
         for episode in range(episodes):
@@ -191,19 +252,25 @@ def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: 
                 if kind == 'threads':
                     numba.set_num_threads(count)
                     samples[run].append(run_episode(missions, timer, episode_seeds, rng))
-                else:
+                elif kind == 'workers':
                     samples[run].append(run_episode(pools[count].world(0), None, episode_seeds, rng))
+                else:
+                    samples[run].append(alone.run_episode((episode + 1) * n_envs))
     finally:
         for pool in pools.values():
             pool.close()
+        if alone is not None:
+            alone.close()
     results = []
+    modes = {'threads': 'in_process', 'workers': 'worker_processes', 'independent': 'independent_processes'}
     for kind, count in runs:
         figures = summarize(n_envs, config.budget, samples[(kind, count)])
-        figures.update(mode='in_process' if kind == 'threads' else 'worker_processes',
-                       numba_threads=count if kind == 'threads' else 1, workers=count if kind == 'workers' else 0,
+        figures.update(mode=modes[kind], numba_threads=count if kind == 'threads' else 1,
+                       workers=count if kind == 'workers' else 0,
+                       independent_processes=count if kind == 'independent' else 0,
                        array_bytes_per_env=array_bytes / n_envs,
                        rss_delta_bytes_per_env=(rss_after - rss_before) / n_envs)
-        if kind == 'workers':   # the work runs in the workers: this process's CPU time says nothing
+        if kind != 'threads':   # the work runs in other processes: this process's CPU time says nothing
             figures.update(team_steps_per_cpu_s=None, cpu_us_per_team_step=None)
         results.append(figures)
     del missions, timer
@@ -219,6 +286,9 @@ def main(argv=None) -> int:
     parser.add_argument('--threads', type=int, nargs='+', default=[1, 2], help='numba thread counts (one process)')
     parser.add_argument('--workers', type=int, nargs='*', default=[2],
                         help='worker process counts (MissionWorkers, 1 numba thread each); none to skip')
+    parser.add_argument('--independent', type=int, default=2,
+                        help='also run that many independent processes sharing nothing (the machine\'s ceiling '
+                             'for stepping missions in parallel, module doc); 0 to skip')
     parser.add_argument('--seed', type=int, default=1)
     args = parser.parse_args(argv)
     if max(args.threads) > numba.config.NUMBA_NUM_THREADS:
@@ -230,6 +300,8 @@ def main(argv=None) -> int:
     BatchedMissions(config, 1).reset([0])  # compile / load every kernel before timing anything
 
     def label(r: dict) -> str:
+        if r['independent_processes']:
+            return f'{r["independent_processes"]} alone'
         return f'{r["workers"]} workers' if r['workers'] else f'{r["numba_threads"]} thread' + (
             's' if r['numba_threads'] > 1 else '')
 
@@ -240,7 +312,8 @@ def main(argv=None) -> int:
     for n_envs in args.envs:
         # small batches: more episodes, so that every figure rests on >= ~400 team steps
         episodes = max(args.episodes, -(-400 // (n_envs * config.budget)))
-        for figures in run_batch_size(config, n_envs, args.threads, args.workers, episodes, args.seed):
+        for figures in run_batch_size(config, n_envs, args.threads, args.workers, episodes, args.seed,
+                                      args.independent):
             results.append(figures)
             split = ' '.join(f'{part} {us(figures["us_per_team_step"][part]):>5}' for part in PARTS)
             per_cpu = figures['team_steps_per_cpu_s']
@@ -249,7 +322,8 @@ def main(argv=None) -> int:
                   f'{figures["team_steps_per_s_with_reset"]:7.1f}, '
                   f'{"-" if per_cpu is None else f"{per_cpu:.1f}"} per CPU-s) | us/team-step: {split}')
 
-    best = max((r for r in results if r['n_envs'] > 1), key=lambda r: r['team_steps_per_s'], default=None)
+    best = max((r for r in results if r['n_envs'] > 1 and not r['independent_processes']),
+               key=lambda r: r['team_steps_per_s'], default=None)
     print()
     print('| run | E | team-steps/s | with reset | per CPU-s | x reference (7.4) | sensor us | '
           'map update us | features us | other us | array MiB/env | RSS MiB/env |')
@@ -270,22 +344,37 @@ def main(argv=None) -> int:
                                                          'team_steps_per_s', 'team_steps_per_s_with_reset')},
                    'target_team_steps_per_s': TARGET_BATCHED_TEAM_STEPS_PER_S,
                    'target_met_steady_state': met, 'target_met_with_reset': met_with_reset}
-        for r in results:   # issue 15: both cores, >= 5,000 team-steps/s at E = 64
-            if r['n_envs'] == 64 and r['workers'] == 2:
-                verdict['two_workers_at_64'] = {'team_steps_per_s': r['team_steps_per_s'],
-                                                'target': TARGET_TWO_CORES_TEAM_STEPS_PER_S,
-                                                'met': r['team_steps_per_s'] >= TARGET_TWO_CORES_TEAM_STEPS_PER_S}
+        at_64 = {(r['mode'], r['workers'] or r['independent_processes'] or r['numba_threads']): r
+                 for r in results if r['n_envs'] == 64}
+        if ('worker_processes', 2) in at_64:   # issue 15: both cores, >= 5,000 team-steps/s at E = 64
+            r = at_64[('worker_processes', 2)]
+            verdict['two_workers_at_64'] = {'team_steps_per_s': r['team_steps_per_s'],
+                                            'target': TARGET_TWO_CORES_TEAM_STEPS_PER_S,
+                                            'met': r['team_steps_per_s'] >= TARGET_TWO_CORES_TEAM_STEPS_PER_S}
+        if ('independent_processes', 2) in at_64 and ('in_process', 1) in at_64:
+            one = at_64[('in_process', 1)]['team_steps_per_s']
+            scaling = at_64[('independent_processes', 2)]['team_steps_per_s'] / one
+            verdict['two_core_ceiling_at_64'] = {
+                'one_thread_team_steps_per_s': one, 'two_independent_processes_x_one_thread': scaling,
+                'one_thread_team_steps_per_s_the_target_needs': TARGET_TWO_CORES_TEAM_STEPS_PER_S / scaling}
         print(f'\nbest batched: {best["team_steps_per_s"]:.0f} team-steps/s steady state '
               f'({best["team_steps_per_s_with_reset"]:.0f} with reset) at E={best["n_envs"]}, {label(best)}: '
               f'target {TARGET_BATCHED_TEAM_STEPS_PER_S:.0f} '
               f'{"MET" if met else "NOT met"} (with reset: {"met" if met_with_reset else "not met"}); '
               f'{best["team_steps_per_s_with_reset"] / REFERENCE_TEAM_STEPS_PER_S:.0f}x the reference code\'s '
               f'{REFERENCE_TEAM_STEPS_PER_S} team-steps/s')
-        for_one = {r['mode'] + str(r['workers'] or r['numba_threads']): r['team_steps_per_s']
-                   for r in results if r['n_envs'] == best['n_envs']}
+        for_one = {r['mode'] + str(r['workers'] or r['independent_processes'] or r['numba_threads']):
+                   r['team_steps_per_s'] for r in results if r['n_envs'] == best['n_envs']}
         if 'in_process1' in for_one:
             print('same E, same run, x 1 thread: ' + ', '.join(f'{k} {v / for_one["in_process1"]:.2f}x'
                                                               for k, v in for_one.items()))
+        if 'two_core_ceiling_at_64' in verdict:
+            c = verdict['two_core_ceiling_at_64']
+            print(f'issue 15 at E=64: two independent processes make '
+                  f'{c["two_independent_processes_x_one_thread"]:.2f}x one thread '
+                  f'({c["one_thread_team_steps_per_s"]:.0f} team-steps/s), so '
+                  f'{TARGET_TWO_CORES_TEAM_STEPS_PER_S:.0f} on 2 cores needs '
+                  f'{c["one_thread_team_steps_per_s_the_target_needs"]:.0f} on one')
     write_report('env', {
         'config': {'n_agents': config.n_agents, 'grid_size': config.grid_size, 'budget': config.budget,
                    'comm_range': config.comms.range},
