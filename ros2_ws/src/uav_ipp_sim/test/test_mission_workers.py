@@ -68,6 +68,50 @@ def test_worker_processes_step_the_same_missions_bit_for_bit(configs):
         assert np.array_equal(pool.world(0).encoder_inputs(16), reference.encoder_inputs(16))
 
 
+def fly_pattern(world, seeds, actions_rng, calls) -> list[np.ndarray]:
+    """One episode asking `calls` (name, args) after the reset and after every step; every answer in order."""
+    answers = []
+
+    def ask():
+        for name, args in calls:
+            value = getattr(world, name)(*args)
+            answers.extend(value.values() if isinstance(value, dict) else [value])
+
+    world.reset(seeds)
+    for _ in range(world.budget):
+        ask()
+        masks = world.action_masks()
+        world.step(np.argmax(actions_rng.random(masks.shape) * masks, axis=-1))
+    return answers
+
+
+def test_a_step_brings_back_what_was_asked_after_the_last_one(configs):
+    """After one episode the world knows what its caller asks after a reset and after a step: the next
+    episode is one round trip per reset and per step, with the same arrays; another pattern is asked again."""
+    strip, _ = configs
+    seeds = [31, 32, 33]
+    pattern = [('encoder_inputs', (32,)), ('actor_observations', (False,)), ('critic_state', ()),
+               ('interest_entropy', ()), ('all_metrics', ([0, 2],))]
+    # the buffered actor planes asked with two arguments in one step: only the first is prepared
+    other = [('actor_observations', (True,)), ('actor_observations', (False,)), ('actor_observations', (True,)),
+             ('lattice_nodes', ()), ('all_metrics', ([1],)), ('encoder_inputs', (16,))]
+    reference = BatchedMissions(strip, len(seeds))
+    with MissionWorkers([(strip, len(seeds), 32)], workers=2) as pool:
+        world = pool.world(0)
+        for episode, calls in enumerate([pattern, pattern, other, other]):
+            before = pool.round_trips
+            expected = fly_pattern(reference, seeds, np.random.default_rng(episode), calls)
+            got = fly_pattern(world, seeds, np.random.default_rng(episode), calls)
+            assert len(expected) == len(got)
+            for i, (a, b) in enumerate(zip(expected, got)):
+                assert a.dtype == b.dtype and np.array_equal(a, b), f'episode {episode}: answer {i} differs'
+            trips = pool.round_trips - before
+            if episode == 1:   # learned: only the reset and the steps go to the workers
+                assert trips == 1 + strip.budget
+            if episode == 3:   # and the two actor-plane calls after the first, every time
+                assert trips == 1 + strip.budget + 2 * strip.budget
+
+
 def test_a_failing_call_is_a_worker_error_and_the_pool_goes_on(configs):
     strip, _ = configs
     with MissionWorkers([(strip, 2)], workers=2) as pool:

@@ -323,6 +323,11 @@ class BatchedMissions:
         return self.stack.area_channels_batch(self.agent_maps.reshape(-1), self.bounds.reshape(e * n, 4), team_bounds,
                                               self.links.reshape(e * n, n)).reshape(e, n, 4, size, size)
 
+    @property
+    def encoder_input_size(self) -> int:
+        """The size the area grid is kept at (0 before the first `encoder_inputs`); another size switches it."""
+        return self.stack.area_size
+
     def agent_logodds(self, env: int, agent: int) -> np.ndarray:
         """(H, W) view of one agent's belief log-odds."""
         return self.stack.logodds[self.agent_maps[env, agent]]

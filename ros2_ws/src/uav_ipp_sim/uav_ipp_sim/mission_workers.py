@@ -13,6 +13,15 @@ inputs at the size a world is built for: ~2 MB more at 30 missions) are written 
 memory-mapped buffer per world instead of being pickled through the pipes (~2 ms per MB here); the buffers'
 files are unlinked once every worker has mapped them, so nothing is left behind however the processes end.
 
+Each world learns what its caller asks between two steps (and after a reset) and sends that list with the next
+`step` (or `reset`): the workers compute those observations right after stepping, so the calls that follow are
+answered from what came back with the step, without another round trip through the pipes. One wait per step
+instead of one per call: every wait lasts as long as the slower worker, so fewer waits give the cores more of
+the step (`bench_env`'s worker figure). Only calls that read the missions are prepared (`PREPARED_METHODS`; encoder
+inputs only at the size the area grid is kept at), one set of arguments per buffered method; any other call, or
+the same one with other arguments, is asked as before.
+After a step that ends every mission nothing is prepared, since a reset comes next.
+
 A mission's results do not depend on the batch it flies in, the slot or the thread count, so a world
 stepped by any number of workers gives the same arrays as one `BatchedMissions` of all its missions, bit
 for bit (uav_ipp_sim/test/test_mission_workers.py). Workers are started with 'spawn' (a fork of a process
@@ -39,6 +48,11 @@ from .batched_world import StepResult
 
 class WorkerError(RuntimeError):
     """A mission worker process died or raised."""
+
+
+# Calls that only read the missions, so a worker may answer them right after a step (module doc).
+PREPARED_METHODS = frozenset({'action_masks', 'actor_observations', 'critic_state', 'encoder_inputs',
+                              'interest_entropy', 'interest_totals', 'lattice_nodes', 'all_metrics'})
 
 
 def output_shapes(config: MissionConfig, n_envs: int,
@@ -97,16 +111,38 @@ def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, int, str]]
             return
         if request is None:
             return
-        world, method, args = request
+        world, method, args, prepare = request
         try:
-            result = getattr(missions[world], method)(*args)
-            view = outputs[world].get(method)
-            if view is not None and view.shape == result.shape:   # encoder inputs of another size: the pipe
-                view[...] = result
-                result = None
+            result = _answer(missions[world], outputs[world], method, args)
+            if prepare is not None:   # a step or a reset: the calls that will follow it, answered now
+                ended = method == 'step' and bool(np.all(result.terminated))
+                result = (result, [] if ended else [_prepared(missions[world], outputs[world], *call)
+                                                    for call in prepare])
             conn.send(('ok', result))
         except Exception:   # noqa: BLE001 - sent back and raised there as a WorkerError
             conn.send(('error', traceback.format_exc()))
+
+
+def _answer(missions, outputs: dict, method: str, args: tuple):
+    """`missions.method(*args)`; an observation of its buffer's shape goes into the buffer (answered None)."""
+    result = getattr(missions, method)(*args)
+    view = outputs.get(method)
+    if view is not None and view.shape == result.shape:   # encoder inputs of another size: the pipe
+        view[...] = result
+        return None
+    return result
+
+
+def _prepared(missions, outputs: dict, method: str, args: tuple) -> tuple[bool, object]:
+    """(True, answer) of a prepared call, or (False, None) if it failed (asked again, it raises there) or would
+    change the missions: encoder inputs of another size than the kept one switch the area grid, which only the
+    caller's own call may do."""
+    if method == 'encoder_inputs' and missions.encoder_input_size != args[0]:
+        return False, None
+    try:
+        return True, _answer(missions, outputs, method, args)
+    except Exception:   # noqa: BLE001 - the caller's own call of it reports the error
+        return False, None
 
 
 class MissionWorkers:
@@ -123,6 +159,7 @@ class MissionWorkers:
         if any(size < 0 for _, _, size in worlds):
             raise ValueError('an encoder input size must be >= 0')
         self.workers = workers
+        self.round_trips = 0   # calls sent to the workers (each waits for the slowest one asked)
         # slices[i][w] = the missions of world i that worker w holds (empty for a world smaller than the pool)
         self.slices = [np.array_split(np.arange(n), workers) for _, n, _ in worlds]
         shm = '/dev/shm' if os.path.isdir('/dev/shm') else None
@@ -159,17 +196,21 @@ class MissionWorkers:
     def world(self, index: int) -> 'WorkerWorld':
         return self._worlds[index]
 
-    def call(self, world: int, method: str, per_worker_args: Sequence[tuple]) -> list:
+    def call(self, world: int, method: str, per_worker_args: Sequence[tuple],
+             prepare: Sequence[Sequence[tuple]] | None = None) -> list:
         """Send `method` with each worker's args to the workers holding part of `world`; their answers.
 
+        With `prepare` (per worker, a list of (method, args)), each answer is (answer, [(ok, prepared answer)]):
+        the worker also answered those calls right after this one (module doc).
         Every asked worker's answer is read before an error is raised, so a call that fails in a worker
         leaves the pool usable; a worker that died closes the pool (its missions are lost)."""
         if not self._finalizer.alive:
             raise WorkerError('the mission workers are closed')
+        self.round_trips += 1
         holders = [w for w in range(self.workers) if len(self.slices[world][w])]
-        for w, args in zip(holders, per_worker_args):
+        for i, (w, args) in enumerate(zip(holders, per_worker_args)):
             try:
-                self._conns[w].send((world, method, args))
+                self._conns[w].send((world, method, args, None if prepare is None else prepare[i]))
             except (BrokenPipeError, OSError) as error:
                 self.close()
                 raise WorkerError(f'mission worker {w} is gone ({error}); the pool is closed') from None
@@ -238,27 +279,63 @@ class WorkerWorld:
         self.config, self.n_envs = config, n_envs
         self.n_agents, self.budget = config.n_agents, config.budget
         self.grid = PlanningGrid(config)
+        # the calls asked after the last reset / step (learned), those asked since the last stepping call,
+        # what that call was ('reset', 'step', or 'ended' after a step that ended every mission), and the
+        # answers the workers prepared with it, by (method, per-worker args)
+        self._after: dict[str, list] = {'reset': [], 'step': []}
+        self._asked: list = []
+        self._since = 'ended'
+        self._ready: dict[tuple, list] = {}
 
     def _parts(self) -> list[np.ndarray]:
         return [part for part in self._pool.slices[self._index] if len(part)]
+
+    def _stepping(self, method: str, per_worker_args: list) -> list:
+        """A reset or a step, sent with the calls asked after the last one of its kind (module doc)."""
+        if self._since != 'ended':
+            self._after[self._since] = self._asked
+        self._asked, self._ready, self._since = [], {}, 'ended'
+        calls = self._after[method]
+        prepare = [[(name, args[w]) for name, args in calls] for w in range(len(per_worker_args))]
+        answers = self._pool.call(self._index, method, per_worker_args, prepare=prepare)
+        results = [answer[0] for answer in answers]
+        prepared = [answer[1] for answer in answers]
+        if all(len(p) == len(calls) for p in prepared):   # empty after a step that ended the missions
+            for c, (name, args) in enumerate(calls):
+                if all(p[c][0] for p in prepared):
+                    self._ready[(name, args)] = [p[c][1] for p in prepared]
+        self._since = method if method == 'reset' or not all(np.all(r.terminated) for r in results) else 'ended'
+        return results
+
+    def _ask(self, method: str, per_worker_args: list) -> list:
+        """A call that reads the missions: its prepared answers if the last step brought them, else asked now."""
+        args = tuple(tuple(a) for a in per_worker_args)
+        key = (method, args)
+        if method in PREPARED_METHODS and key not in self._asked and (
+                method not in self._outputs or all(name != method for name, _ in self._asked)):
+            self._asked.append(key)   # one set of arguments per buffered method: the buffer holds one
+        if key in self._ready:
+            return self._ready[key]
+        if method in self._outputs:   # the buffer is overwritten: what was prepared in it is gone
+            self._ready = {k: v for k, v in self._ready.items() if k[0] != method}
+        return self._pool.call(self._index, method, per_worker_args)
 
     def reset(self, seeds, envs=None) -> None:
         """Start new missions with `seeds` in every mission (`envs` other than all is not served)."""
         if envs is not None and not np.array_equal(np.atleast_1d(envs), np.arange(self.n_envs)):
             raise ValueError('WorkerWorld.reset resets every mission of the world')
         seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (self.n_envs,))
-        self._pool.call(self._index, 'reset', [(seeds[part],) for part in self._parts()])
+        self._stepping('reset', [(seeds[part],) for part in self._parts()])
 
     def step(self, actions) -> StepResult:
         """One team step of every mission with actions (E, N)."""
         actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs, self.n_agents)
-        results = self._pool.call(self._index, 'step', [(actions[part],) for part in self._parts()])
+        results = self._stepping('step', [(actions[part],) for part in self._parts()])
         return StepResult(*(np.concatenate([getattr(r, name) for r in results])
                             for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction')))
 
     def _joined(self, method: str, *args) -> np.ndarray:
-        parts = self._parts()
-        answers = self._pool.call(self._index, method, [args] * len(parts))
+        answers = self._ask(method, [args] * len(self._parts()))
         if answers[0] is None:   # written into the buffer; a copy, as BatchedMissions returns new arrays
             return np.array(self._outputs[method])
         return np.concatenate(answers)
@@ -267,13 +344,13 @@ class WorkerWorld:
         return self._joined('action_masks')
 
     def actor_observations(self, lookahead: bool = True) -> np.ndarray:
-        return self._joined('actor_observations', lookahead)
+        return self._joined('actor_observations', bool(lookahead))
 
     def critic_state(self) -> np.ndarray:
         return self._joined('critic_state')
 
     def encoder_inputs(self, size: int) -> np.ndarray:
-        return self._joined('encoder_inputs', size)
+        return self._joined('encoder_inputs', int(size))
 
     def interest_entropy(self) -> np.ndarray:
         return self._joined('interest_entropy')
@@ -289,5 +366,5 @@ class WorkerWorld:
         envs = np.arange(self.n_envs) if envs is None else np.asarray(envs, dtype=np.int64)
         parts = self._parts()
         local = [(envs[np.isin(envs, part)] - part[0]).tolist() for part in parts]
-        answers = [a for a in self._pool.call(self._index, 'all_metrics', [(ids,) for ids in local]) if a]
+        answers = [a for a in self._ask('all_metrics', [(tuple(ids),) for ids in local]) if a]
         return {name: np.concatenate([a[name] for a in answers]) for name in (answers[0] if answers else ())}
