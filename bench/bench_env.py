@@ -234,9 +234,7 @@ def run_batch_size(config, n_envs: int, thread_counts, worker_counts, episodes: 
         numba.set_num_threads(threads)
         run_episode(missions, timer, seeds, rng)
     rss_after = rss_bytes()
-    array_bytes = sum(array.nbytes for array in (
-        missions.stack.logodds, missions.stack.pooled, missions.stack.totals, missions.stack.interest,
-        missions.truth, missions.seen, missions.nodes, missions.links, missions.bounds, missions.remaining))
+    array_bytes = missions.mission_nbytes
     pools = {w: MissionWorkers([(config, n_envs)], w) for w in worker_counts if w <= n_envs}
     for pool in pools.values():
         run_episode(pool.world(0), None, seeds, rng)

@@ -11,6 +11,8 @@
   The full-resolution path the encoders had before (features.map_channels, then the encoder's own
   downsampling) is timed beside it as `map_channels` / `decision_<kind>_full_resolution`.
 * Targets (issue 15): cycle <= 1.25 x none, decision <= 1 ms p50, peak RSS <= 500 MiB, for every encoder.
+  Where the peak goes is printed beside it: the RSS after the imports (before any mission), the bytes of the
+  missions' arrays (`BatchedMissions.mission_nbytes`), and the rest.
 * The machine is shared, and one process per encoder sees only its own stretch of it (measured, 3 cycles, one
   process each: ae 1.05x to 1.76x none over five runs of the same code). So the encoders run ``--rounds`` times in
   turn and each keeps its fastest round (the least disturbed one), with every round's cycle time beside it;
@@ -68,10 +70,12 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
 
     from uav_ipp_train.learning.training import PRESETS, Trainer
 
+    libraries = proc_status_mib('VmRSS')                     # what every training process holds before a mission
     config = PRESETS['default'].replace(encoder=kind, encoder_path=encoder_path or '', threads=2, workers=workers)
     if n_envs:
         config = config.replace(n_envs=n_envs)
     trainer = Trainer(config, run_dir, tensorboard=False)
+    missions = sum(world.mission_nbytes for _, world in trainer.groups if hasattr(world, 'mission_nbytes')) / 2**20
     trainer.train_cycle()                                    # warm-up: numba / torch first calls
     rows = [trainer.train_cycle() for _ in range(cycles)]
     trainer.close()
@@ -84,7 +88,8 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
                'cycle_per_1000_team_steps_s': (collect + update) / team_steps * 1000,
                'team_steps_per_cycle': team_steps, 'agent_samples_per_cycle': team_steps * trainer.n_agents,
                'cycles_timed': cycles, 'n_envs': config.n_envs, 'workers': workers,
-               'peak_rss_mib': proc_status_mib('VmHWM'), 'largest_mission_worker_peak_rss_mib': worker_peak})
+               'peak_rss_mib': proc_status_mib('VmHWM'), 'largest_mission_worker_peak_rss_mib': worker_peak,
+               'rss_after_imports_mib': libraries, 'mission_arrays_mib': missions})
 
 
 def fastest_rounds(encoder_paths: dict, run_dir: Path, label: str, rounds: int, cycles: int, n_envs: int | None,
@@ -99,7 +104,7 @@ def fastest_rounds(encoder_paths: dict, run_dir: Path, label: str, rounds: int, 
     for kind, rows in runs.items():
         best[kind] = dict(min(rows, key=lambda row: row['cycle_s']))
         best[kind]['rounds_cycle_s'] = [row['cycle_s'] for row in rows]
-        for key in ('peak_rss_mib', 'largest_mission_worker_peak_rss_mib'):
+        for key in ('peak_rss_mib', 'largest_mission_worker_peak_rss_mib', 'rss_after_imports_mib'):
             best[kind][key] = max(row[key] for row in rows)
     return best
 
@@ -264,6 +269,13 @@ def main(argv=None) -> int:
                   f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
                   f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}  "
                   f"(rounds: {', '.join(f'{c:.2f}' for c in e['rounds_cycle_s'])} s)")
+    for runs in figures['by_n_envs'].values():
+        for kind in ENCODERS:
+            e = runs[kind]
+            print(f"{kind:8} {e['n_envs']:6d} memory: {e['rss_after_imports_mib']:.0f} MiB after the imports, "
+                  f"{e['mission_arrays_mib']:.0f} MiB of mission arrays ({e['mission_arrays_mib'] / e['n_envs']:.1f} "
+                  f"per mission), {e['peak_rss_mib'] - e['rss_after_imports_mib'] - e['mission_arrays_mib']:.0f} MiB "
+                  f"more at the peak (compiled kernels, torch's passes, validation)")
     for workers, runs in figures['by_workers'].items():
         for kind in ENCODERS:
             e = runs[kind]

@@ -165,3 +165,16 @@ def test_planes_without_lookahead_decide_as_the_full_planes_for_an_actor_that_do
         actions = team(missions)
         np.testing.assert_array_equal(team.last_probabilities.reshape(expected.shape), expected)
         np.testing.assert_array_equal(actions.ravel(), np.argmax(expected, axis=-1))
+
+
+def test_mission_bytes_grow_by_one_missions_share_and_hold_every_map(config):
+    """`mission_nbytes` (what the benchmarks report as one more mission's cost): E missions are E times one,
+    the encoders' area grid included once it is kept, and the float32 maps (agents' and global) are in it."""
+    one, three = BatchedMissions(config, 1), BatchedMissions(config, 3)
+    assert three.mission_nbytes == 3 * one.mission_nbytes
+    maps = (config.n_agents + 1) * config.grid_size ** 2 * 4
+    assert maps < one.mission_nbytes < 1.5 * maps
+    for world in (one, three):
+        world.reset(np.arange(world.n_envs))
+        world.encoder_inputs(32)
+    assert three.mission_nbytes == 3 * one.mission_nbytes

@@ -324,6 +324,15 @@ class BatchedMissions:
                                               self.links.reshape(e * n, n)).reshape(e, n, 4, size, size)
 
     @property
+    def mission_nbytes(self) -> int:
+        """Bytes of the per-mission arrays (maps and their statistics, truth, interest, poses, ...), all missions:
+        what one more mission at once costs, next to the libraries' fixed share (bench_env, bench_training)."""
+        stack = self.stack
+        arrays = [stack.logodds, stack.pooled, stack.totals, stack.interest, stack.area, self.truth, self._seen,
+                  self.nodes, self.links, self.bounds, self.remaining, self.steps, self.seeds]
+        return sum(array.nbytes for array in arrays if array is not None)
+
+    @property
     def encoder_input_size(self) -> int:
         """The size the area grid is kept at (0 before the first `encoder_inputs`); another size switches it."""
         return self.stack.area_size
