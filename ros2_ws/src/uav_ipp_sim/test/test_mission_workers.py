@@ -7,7 +7,7 @@ import pytest
 
 from uav_ipp_agent.mission import apply_overrides, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
-from uav_ipp_sim.mission_workers import MissionWorkers, WorkerError
+from uav_ipp_sim.mission_workers import MissionWorkers, WorkerError, reset_worlds, step_worlds
 
 OBSERVATIONS = ('action_masks', 'actor_observations', 'critic_state', 'interest_entropy', 'interest_totals')
 
@@ -110,6 +110,36 @@ def test_a_step_brings_back_what_was_asked_after_the_last_one(configs):
                 assert trips == 1 + strip.budget
             if episode == 3:   # and the two actor-plane calls after the first, every time
                 assert trips == 1 + strip.budget + 2 * strip.budget
+
+
+def test_worlds_stepped_together_equal_worlds_stepped_alone_and_one_failure_keeps_the_pipes_in_step(configs):
+    """step_worlds / reset_worlds send every world's call before reading any answer: the same results as world
+    after world (a BatchedMissions among them steps in process); a step that fails in one world is raised after
+    the other worlds' answers are read, so the pool goes on serving both."""
+    strip, corner = configs
+    with MissionWorkers([(strip, 3), (corner, 2)], workers=2) as pool:
+        worlds = [pool.world(0), pool.world(1), BatchedMissions(strip, 1)]
+        alone = [BatchedMissions(strip, 3), BatchedMissions(corner, 2), BatchedMissions(strip, 1)]
+        seeds = [np.array([1, 2, 3]), np.array([4, 5]), np.array([6])]
+        reset_worlds(worlds, seeds)
+        for world, world_seeds in zip(alone, seeds):
+            world.reset(world_seeds)
+        rng = np.random.default_rng(3)
+        for _ in range(strip.budget):
+            actions = [np.argmax(rng.random(w.action_masks().shape) * w.action_masks(), axis=-1) for w in alone]
+            together = step_worlds(worlds, actions)
+            for world, result, action in zip(alone, together, actions):
+                expected = world.step(action)
+                assert np.array_equal(result.rewards, expected.rewards)
+                assert np.array_equal(result.executed_actions, expected.executed_actions)
+            for a, b in zip(worlds, alone):
+                assert np.array_equal(a.critic_state(), b.critic_state())
+        pool.world(1).reset([7, 8])   # world 0 has spent its budget, world 1 has not
+        zeros = [np.zeros((w.n_envs, strip.n_agents), np.int64) for w in worlds[:2]]
+        with pytest.raises(WorkerError, match='reset it first'):
+            step_worlds(worlds[:2], zeros)
+        reset_worlds(worlds[:2], [[1, 2, 3], [4, 5]])
+        assert [r.rewards.shape for r in step_worlds(worlds[:2], zeros)] == [(3,), (2,)]
 
 
 def test_a_failing_call_is_a_worker_error_and_the_pool_goes_on(configs):

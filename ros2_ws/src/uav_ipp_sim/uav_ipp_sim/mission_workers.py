@@ -20,7 +20,9 @@ instead of one per call: every wait lasts as long as the slower worker, so fewer
 the step (`bench_env`'s worker figure). Only calls that read the missions are prepared (`PREPARED_METHODS`; encoder
 inputs only at the size the area grid is kept at), one set of arguments per buffered method; any other call, or
 the same one with other arguments, is asked as before.
-After a step that ends every mission nothing is prepared, since a reset comes next.
+After a step that ends every mission nothing is prepared, since a reset comes next. `step_worlds` (and
+`reset_worlds`) step several worlds of a pool (training's one per scenario) with one wait for all of them: every
+world's step is sent before any answer is read, and each worker steps its slices one after another.
 
 A mission's results do not depend on the batch it flies in, the slot or the thread count, so a world
 stepped by any number of workers gives the same arrays as one `BatchedMissions` of all its missions, bit
@@ -204,6 +206,12 @@ class MissionWorkers:
         the worker also answered those calls right after this one (module doc).
         Every asked worker's answer is read before an error is raised, so a call that fails in a worker
         leaves the pool usable; a worker that died closes the pool (its missions are lost)."""
+        return self.answers(self.send(world, method, per_worker_args, prepare))
+
+    def send(self, world: int, method: str, per_worker_args: Sequence[tuple],
+             prepare: Sequence[Sequence[tuple]] | None = None) -> list[int]:
+        """`call` without waiting: the workers asked, whose answers `answers` reads. Calls sent to one worker
+        are answered in the order they were sent, so several worlds' calls can be sent before any answer."""
         if not self._finalizer.alive:
             raise WorkerError('the mission workers are closed')
         self.round_trips += 1
@@ -214,6 +222,10 @@ class MissionWorkers:
             except (BrokenPipeError, OSError) as error:
                 self.close()
                 raise WorkerError(f'mission worker {w} is gone ({error}); the pool is closed') from None
+        return holders
+
+    def answers(self, holders: Sequence[int]) -> list:
+        """The answers of `holders` to the oldest call sent to them and not read yet (see `call`)."""
         answers, failures = [], []
         for w in holders:
             try:
@@ -290,14 +302,18 @@ class WorkerWorld:
     def _parts(self) -> list[np.ndarray]:
         return [part for part in self._pool.slices[self._index] if len(part)]
 
-    def _stepping(self, method: str, per_worker_args: list) -> list:
+    def _start(self, method: str, per_worker_args: list) -> tuple:
         """A reset or a step, sent with the calls asked after the last one of its kind (module doc)."""
         if self._since != 'ended':
             self._after[self._since] = self._asked
         self._asked, self._ready, self._since = [], {}, 'ended'
         calls = self._after[method]
         prepare = [[(name, args[w]) for name, args in calls] for w in range(len(per_worker_args))]
-        answers = self._pool.call(self._index, method, per_worker_args, prepare=prepare)
+        return method, calls, self._pool.send(self._index, method, per_worker_args, prepare=prepare)
+
+    def _stepped(self, started: tuple) -> list:
+        method, calls, holders = started
+        answers = self._pool.answers(holders)
         results = [answer[0] for answer in answers]
         prepared = [answer[1] for answer in answers]
         if all(len(p) == len(calls) for p in prepared):   # empty after a step that ended the missions
@@ -324,13 +340,24 @@ class WorkerWorld:
         """Start new missions with `seeds` in every mission (`envs` other than all is not served)."""
         if envs is not None and not np.array_equal(np.atleast_1d(envs), np.arange(self.n_envs)):
             raise ValueError('WorkerWorld.reset resets every mission of the world')
-        seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (self.n_envs,))
-        self._stepping('reset', [(seeds[part],) for part in self._parts()])
+        self._finish(self._begin('reset', seeds))
 
     def step(self, actions) -> StepResult:
         """One team step of every mission with actions (E, N)."""
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.n_envs, self.n_agents)
-        results = self._stepping('step', [(actions[part],) for part in self._parts()])
+        return self._finish(self._begin('step', actions))
+
+    def _begin(self, method: str, values) -> tuple:
+        """Send a reset (seeds) or a step (actions) to the workers without waiting (`_finish` reads it)."""
+        if method == 'reset':
+            values = np.broadcast_to(np.asarray(values, dtype=np.int64), (self.n_envs,))
+        else:
+            values = np.asarray(values, dtype=np.int64).reshape(self.n_envs, self.n_agents)
+        return self._start(method, [(values[part],) for part in self._parts()])
+
+    def _finish(self, started: tuple) -> StepResult | None:
+        results = self._stepped(started)
+        if started[0] == 'reset':
+            return None
         return StepResult(*(np.concatenate([getattr(r, name) for r in results])
                             for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction')))
 
@@ -368,3 +395,29 @@ class WorkerWorld:
         local = [(envs[np.isin(envs, part)] - part[0]).tolist() for part in parts]
         answers = [a for a in self._ask('all_metrics', [(tuple(ids),) for ids in local]) if a]
         return {name: np.concatenate([a[name] for a in answers]) for name in (answers[0] if answers else ())}
+
+
+def step_worlds(worlds: Sequence, actions: Sequence[np.ndarray]) -> list[StepResult]:
+    """`world.step(actions[i])` of every world, in order: BatchedMissions step in this process; the steps of
+    WorkerWorlds are all sent before any answer is read, so the workers step one world after another without
+    waiting for this process in between (one wait for all of them, not one per world)."""
+    return _all_worlds(worlds, 'step', actions)
+
+
+def reset_worlds(worlds: Sequence, seeds: Sequence[np.ndarray]) -> None:
+    """`world.reset(seeds[i])` of every world, as `step_worlds` steps them."""
+    _all_worlds(worlds, 'reset', seeds)
+
+
+def _all_worlds(worlds: Sequence, method: str, values: Sequence) -> list:
+    started = {i: world._begin(method, v) for i, (world, v) in enumerate(zip(worlds, values))
+               if isinstance(world, WorkerWorld)}
+    results, failure = [], None
+    for i, (world, v) in enumerate(zip(worlds, values)):
+        try:   # every sent call is read, even after one failed, so that the pipes stay in step
+            results.append(world._finish(started[i]) if i in started else getattr(world, method)(v))
+        except WorkerError as error:
+            failure = failure or error
+    if failure is not None:
+        raise failure
+    return results

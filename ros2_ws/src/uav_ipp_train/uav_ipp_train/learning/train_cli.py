@@ -23,6 +23,7 @@ from uav_ipp_agent.encoders import EncoderArtifactError
 from uav_ipp_agent.mission import MissionConfigError
 from uav_ipp_sim.terrain import SCENARIOS
 from uav_ipp_train.cli_args import nonnegative_float, nonnegative_int, positive_float, positive_int
+from uav_ipp_train.learning.evaluation import usable_cores
 from uav_ipp_train.learning.training import PRESETS, TRAIN_ENCODER_CHOICES, CheckpointError, Trainer
 
 
@@ -52,8 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     group.add_argument('--seed', type=nonnegative_int)
     group.add_argument('--threads', type=positive_int, help='torch CPU threads')
     group.add_argument('--workers', type=positive_int,
-                       help='mission worker processes stepping the collection missions (default 1: in this process); '
-                            'the batches are the same for any count')
+                       help='mission worker processes stepping the collection missions (default: one per usable '
+                            'core, at most the missions of a scenario; 1: in this process, the least memory); the '
+                            'batches are the same for any count')
     group.add_argument('--n-envs', type=positive_int, help='missions stepped at once')
     group.add_argument('--episodes-per-cycle', type=positive_int)
     group.add_argument('--eval-every', type=positive_int)
@@ -106,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
             if 'n_envs' in overrides and 'episodes_per_cycle' not in overrides:
                 overrides['episodes_per_cycle'] = overrides['n_envs']
             config = config.replace(**overrides)
+            if args.workers is None:   # one per usable core, at most a scenario's missions: the same batches
+                config = config.replace(workers=min(usable_cores(), -(-config.n_envs // len(config.scenarios))))
             if (Path(args.out) / 'checkpoint.pt').exists():
                 parser.error(f'{args.out} already holds a run: pass --resume {args.out} to continue it')
             trainer = Trainer(config, args.out, progress=not args.no_progress, tensorboard=not args.no_tensorboard)

@@ -83,7 +83,7 @@ from uav_ipp_agent.encoders import ENCODER_KINDS, library_versions, load_encoder
 from uav_ipp_agent.features import ACTOR_PLANES, MAP_CHANNELS, PlanningGrid
 from uav_ipp_agent.mission import MissionConfig, RewardConfig, load_mission
 from uav_ipp_sim.batched_world import BatchedMissions
-from uav_ipp_sim.mission_workers import MissionWorkers
+from uav_ipp_sim.mission_workers import MissionWorkers, reset_worlds, step_worlds
 from uav_ipp_sim.team_policies import ActorTeamPolicy, observe
 from uav_ipp_sim.terrain import GENERATED_SCENARIOS, PAPER_SCENARIOS
 from uav_ipp_train.learning.coma import ComaConfig, ComaLearner, EpisodeBatch
@@ -368,10 +368,12 @@ class Trainer:
         states, planes, features = batch.states[rows], batch.planes[rows], batch.map_features
         features = None if features is None else features[rows]
         masks, actions, rewards = batch.masks[rows], batch.actions[rows], batch.rewards[rows]
-        for _, missions in self.groups:
-            seeds = TRAIN_SEED_BASE + 10_000_000 * cfg.seed + self.episodes + np.arange(missions.n_envs)
+        worlds, seeds = [m for _, m in self.groups], []
+        for missions in worlds:
+            seeds.append(TRAIN_SEED_BASE + 10_000_000 * cfg.seed + self.episodes + np.arange(missions.n_envs))
             self.episodes += missions.n_envs
-            missions.reset(seeds)
+        reset_worlds(worlds, seeds)
+        splits = np.cumsum([m.n_envs for m in worlds])[:-1]   # each world's rows of the round
         interest_totals = np.concatenate([m.interest_totals() for _, m in self.groups])
         reduction = np.zeros((e, t_steps), np.float32)
         for t in range(t_steps):
@@ -385,12 +387,9 @@ class Trainer:
             probs = self.policy.probabilities(planes[:, t].reshape(e * n, *planes.shape[3:]),
                                               masks[:, t].reshape(e * n, -1), flat_features, eps)
             actions[:, t] = sample_actions(probs, self.rng).reshape(e, n)
-            row = 0
-            for _, missions in self.groups:
-                result = missions.step(actions[row:row + missions.n_envs, t])
-                rewards[row:row + missions.n_envs, t] = result.rewards
-                reduction[row:row + missions.n_envs, t] = result.entropy_reduction
-                row += missions.n_envs
+            results = step_worlds(worlds, np.split(actions[:, t], splits))
+            rewards[:, t] = np.concatenate([result.rewards for result in results])
+            reduction[:, t] = np.concatenate([result.entropy_reduction for result in results])
         self.env_steps += e * t_steps
         roi_entropy = (np.concatenate([m.interest_entropy() for _, m in self.groups])
                        / np.maximum(interest_totals, 1e-12))
