@@ -21,8 +21,8 @@ Figures per (threads or workers, E):
 
 `--independent N` (default 2) also runs the E missions as N independent processes of E / N missions, 1 numba
 thread each, that share nothing and are started together each episode: what N cores of this machine give for
-this work with no coordination at all, the ceiling for any way of stepping missions in parallel. Issue 15's
-5,000 team-steps/s on 2 cores divided by that scaling is the 1-thread figure it needs; both are printed.
+this work with no coordination at all, the ceiling for any way of stepping missions in parallel. At E = 64 the
+figure per process (32 missions each) is printed beside the 2,500 each would need for issue 15's 5,000 on 2 cores.
 
     source scripts/env.sh && python bench/bench_env.py            # default, ~1-2 minutes
     python bench/bench_env.py --envs 1 16 32 64 128 --episodes 8      # more
@@ -351,10 +351,12 @@ def main(argv=None) -> int:
                                             'met': r['team_steps_per_s'] >= TARGET_TWO_CORES_TEAM_STEPS_PER_S}
         if ('independent_processes', 2) in at_64 and ('in_process', 1) in at_64:
             one = at_64[('in_process', 1)]['team_steps_per_s']
-            scaling = at_64[('independent_processes', 2)]['team_steps_per_s'] / one
+            alone = at_64[('independent_processes', 2)]['team_steps_per_s']
             verdict['two_core_ceiling_at_64'] = {
-                'one_thread_team_steps_per_s': one, 'two_independent_processes_x_one_thread': scaling,
-                'one_thread_team_steps_per_s_the_target_needs': TARGET_TWO_CORES_TEAM_STEPS_PER_S / scaling}
+                'one_thread_team_steps_per_s': one, 'two_independent_processes_team_steps_per_s': alone,
+                'two_independent_processes_x_one_thread': alone / one,
+                'per_process_of_32_missions_team_steps_per_s': alone / 2,
+                'per_process_the_target_needs': TARGET_TWO_CORES_TEAM_STEPS_PER_S / 2}
         print(f'\nbest batched: {best["team_steps_per_s"]:.0f} team-steps/s steady state '
               f'({best["team_steps_per_s_with_reset"]:.0f} with reset) at E={best["n_envs"]}, {label(best)}: '
               f'target {TARGET_BATCHED_TEAM_STEPS_PER_S:.0f} '
@@ -368,11 +370,12 @@ def main(argv=None) -> int:
                                                               for k, v in for_one.items()))
         if 'two_core_ceiling_at_64' in verdict:
             c = verdict['two_core_ceiling_at_64']
-            print(f'issue 15 at E=64: two independent processes make '
-                  f'{c["two_independent_processes_x_one_thread"]:.2f}x one thread '
-                  f'({c["one_thread_team_steps_per_s"]:.0f} team-steps/s), so '
+            print(f'issue 15 at E=64: two independent processes of 32 missions make '
+                  f'{c["two_independent_processes_team_steps_per_s"]:.0f} team-steps/s '
+                  f'({c["two_independent_processes_x_one_thread"]:.2f}x one thread of 64), '
+                  f'{c["per_process_of_32_missions_team_steps_per_s"]:.0f} each; '
                   f'{TARGET_TWO_CORES_TEAM_STEPS_PER_S:.0f} on 2 cores needs '
-                  f'{c["one_thread_team_steps_per_s_the_target_needs"]:.0f} on one')
+                  f'{c["per_process_the_target_needs"]:.0f} from each')
     write_report('env', {
         'config': {'n_agents': config.n_agents, 'grid_size': config.grid_size, 'budget': config.budget,
                    'comm_range': config.comms.range},
