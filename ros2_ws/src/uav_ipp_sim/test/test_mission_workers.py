@@ -140,6 +140,9 @@ def test_worlds_stepped_together_equal_worlds_stepped_alone_and_one_failure_keep
             step_worlds(worlds[:2], zeros)
         reset_worlds(worlds[:2], [[1, 2, 3], [4, 5]])
         assert [r.rewards.shape for r in step_worlds(worlds[:2], zeros)] == [(3,), (2,)]
+        with pytest.raises(ValueError):   # world 1's actions are refused after world 0's step was sent
+            step_worlds(worlds[:2], [zeros[0], np.zeros((5, 5), np.int64)])
+        assert [r.rewards.shape for r in step_worlds(worlds[:2], zeros)] == [(3,), (2,)]
 
 
 def test_a_failing_call_is_a_worker_error_and_the_pool_goes_on(configs):

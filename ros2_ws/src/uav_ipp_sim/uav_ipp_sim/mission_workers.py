@@ -410,13 +410,28 @@ def reset_worlds(worlds: Sequence, seeds: Sequence[np.ndarray]) -> None:
 
 
 def _all_worlds(worlds: Sequence, method: str, values: Sequence) -> list:
-    started = {i: world._begin(method, v) for i, (world, v) in enumerate(zip(worlds, values))
-               if isinstance(world, WorkerWorld)}
-    results, failure = [], None
+    """Every WorkerWorld's call sent, then every world's answer read in order. Every sent call is read even
+    after a failure (the first is raised at the end), so that the pipes stay in step."""
+    started, results, failure = {}, [], None
     for i, (world, v) in enumerate(zip(worlds, values)):
-        try:   # every sent call is read, even after one failed, so that the pipes stay in step
+        if isinstance(world, WorkerWorld):
+            try:
+                started[i] = world._begin(method, v)
+            except Exception as error:   # noqa: BLE001 - raised below, once the sent calls are read
+                failure = error
+                break
+    if failure is not None:
+        for i, world in enumerate(worlds):
+            if i in started:
+                try:
+                    world._finish(started[i])
+                except WorkerError:
+                    pass
+        raise failure
+    for i, (world, v) in enumerate(zip(worlds, values)):
+        try:
             results.append(world._finish(started[i]) if i in started else getattr(world, method)(v))
-        except WorkerError as error:
+        except Exception as error:   # noqa: BLE001 - raised below, once the sent calls are read
             failure = failure or error
     if failure is not None:
         raise failure
