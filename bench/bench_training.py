@@ -262,6 +262,7 @@ def main(argv=None) -> int:
             entry['meets_500mib_rss_target'] = entry['peak_rss_mib'] <= 500
     print(f"{'encoder':8} {'n_envs':>6} {'cycle s':>8} {'collect s':>9} {'update s':>9} {'s/1k steps':>10} "
           f"{'x none':>7} {'decide ms':>9} {'peak MiB':>8}")
+    memory = []
     for runs in figures['by_n_envs'].values():
         for kind in ENCODERS:
             e = runs[kind]
@@ -269,13 +270,12 @@ def main(argv=None) -> int:
                   f"{e['cycle_per_1000_team_steps_s']:10.2f} {e['cycle_time_vs_none']:7.2f} "
                   f"{figures['encoders'][kind]['decision_ms']['median_ms']:9.2f} {e['peak_rss_mib']:8.0f}  "
                   f"(rounds: {', '.join(f'{c:.2f}' for c in e['rounds_cycle_s'])} s)")
-    for runs in figures['by_n_envs'].values():
-        for kind in ENCODERS:
-            e = runs[kind]
-            print(f"{kind:8} {e['n_envs']:6d} memory: {e['rss_after_imports_mib']:.0f} MiB after the imports, "
-                  f"{e['mission_arrays_mib']:.0f} MiB of mission arrays ({e['mission_arrays_mib'] / e['n_envs']:.1f} "
-                  f"per mission), {e['peak_rss_mib'] - e['rss_after_imports_mib'] - e['mission_arrays_mib']:.0f} MiB "
-                  f"more at the peak (compiled kernels, torch's passes, validation)")
+            memory.append(f"{kind:8} {e['n_envs']:6d} memory: {e['rss_after_imports_mib']:.0f} MiB after the imports, "
+                          f"{e['mission_arrays_mib']:.0f} MiB of mission arrays "
+                          f"({e['mission_arrays_mib'] / e['n_envs']:.1f} per mission), "
+                          f"{e['peak_rss_mib'] - e['rss_after_imports_mib'] - e['mission_arrays_mib']:.0f} MiB "
+                          "more at the peak (compiled kernels, torch's passes, validation)")
+    print('\n'.join(memory))
     for workers, runs in figures['by_workers'].items():
         for kind in ENCODERS:
             e = runs[kind]
