@@ -215,12 +215,17 @@ def main(argv=None) -> int:
     parser.add_argument('--decisions', type=int, default=200, help='timed decisions per encoder')
     parser.add_argument('--n-envs', type=int, nargs='+', help="missions flown at once (default: the preset's); "
                         'the first value gives the main table, the others are timed beside it')
-    parser.add_argument('--workers', type=int, nargs='*', default=[],
+    parser.add_argument('--workers', type=int, nargs='*',
                         help='also time collection in this many mission worker processes (train --workers), at the '
-                             'first --n-envs; peak RSS then is the trainer\'s, the largest worker\'s beside it')
+                             'first --n-envs; peak RSS then is the trainer\'s, the largest worker\'s beside it '
+                             '(default: the usable cores, train\'s default, when there are 2 or more; none to skip)')
     args, _ = parser.parse_known_args(argv)
     from uav_ipp_agent.mission import load_mission
+    from uav_ipp_train.learning.evaluation import usable_cores
     from uav_ipp_train.learning.training import PRESETS
+
+    if args.workers is None:
+        args.workers = [usable_cores()] if usable_cores() > 1 else []
 
     grid_size = load_mission().grid_size
     sweep = args.n_envs or [PRESETS['default'].n_envs]
@@ -242,6 +247,9 @@ def main(argv=None) -> int:
                 runs[kind]['cycle_time_vs_in_process'] = runs[kind]['cycle_s'] / figures['encoders'][kind]['cycle_s']
                 runs[kind]['collect_time_vs_in_process'] = (runs[kind]['collect_s']
                                                             / figures['encoders'][kind]['collect_s'])
+                # the trainer's peak plus every worker at the largest one's (their peaks need not coincide)
+                runs[kind]['all_processes_peak_rss_mib_at_most'] = (
+                    runs[kind]['peak_rss_mib'] + workers * runs[kind]['largest_mission_worker_peak_rss_mib'])
             figures['by_workers'][str(workers)] = runs
         latency = decision_latency(paths, args.decisions)
     for kind in ENCODERS:
@@ -282,7 +290,8 @@ def main(argv=None) -> int:
             print(f"{kind:8} {e['n_envs']:6d} in {workers} mission workers: cycle {e['cycle_s']:.2f} s "
                   f"({e['cycle_time_vs_in_process']:.2f}x in process), collect {e['collect_s']:.2f} s "
                   f"({e['collect_time_vs_in_process']:.2f}x), peak RSS trainer {e['peak_rss_mib']:.0f} MiB, "
-                  f"largest worker {e['largest_mission_worker_peak_rss_mib']:.0f} MiB")
+                  f"largest worker {e['largest_mission_worker_peak_rss_mib']:.0f} MiB, at most "
+                  f"{e['all_processes_peak_rss_mib_at_most']:.0f} MiB in all")
     benchlib.write_report('training', figures)
     return 0
 
