@@ -16,7 +16,8 @@
 * The machine is shared, and one process per encoder sees only its own stretch of it (measured, 3 cycles, one
   process each: ae 1.05x to 1.76x none over five runs of the same code). So the encoders run ``--rounds`` times in
   turn and each keeps its fastest round (the least disturbed one), with every round's cycle time beside it;
-  peak RSS is the largest over the rounds.
+  peak RSS is the largest over the rounds. The ``--n-envs`` and ``--workers`` variants take their turns within
+  the same rounds, so that in-process and worker figures come from the same stretch too.
 
 The pca / ae artifacts here are *unfitted* (random orthonormal components, an untrained autoencoder of the
 fitted architecture): their compute cost does not depend on the weights, and the benchmark must not depend
@@ -92,20 +93,24 @@ def training_worker(kind: str, encoder_path: str | None, run_dir: str, cycles: i
                'rss_after_imports_mib': libraries, 'mission_arrays_mib': missions})
 
 
-def fastest_rounds(encoder_paths: dict, run_dir: Path, label: str, rounds: int, cycles: int, n_envs: int | None,
-                   workers: int = 1) -> dict:
-    """Every encoder timed `rounds` times, in turn (none, pca, ae, none, ...): per encoder its fastest round's figures,
-    every round's cycle seconds, and the largest peak RSS of its rounds."""
-    runs = {kind: [] for kind in encoder_paths}
+def fastest_rounds(encoder_paths: dict, run_dir: Path, variants: dict, rounds: int, cycles: int) -> dict:
+    """Every variant (label -> (n_envs, workers)) and every encoder timed `rounds` times, all in turn within each
+    round (variant 1: none, pca, ae; variant 2: ...; then again), so every ratio between them comes from the same
+    stretch of the machine. Per variant and encoder: its fastest round's figures, every round's cycle seconds,
+    and the largest peak RSS of its rounds."""
+    runs = {label: {kind: [] for kind in encoder_paths} for label in variants}
     for r in range(rounds):
-        for kind, path in encoder_paths.items():
-            runs[kind].append(run_training(kind, path, run_dir / f'run-{kind}-{label}-r{r}', cycles, n_envs, workers))
-    best = {}
-    for kind, rows in runs.items():
-        best[kind] = dict(min(rows, key=lambda row: row['cycle_s']))
-        best[kind]['rounds_cycle_s'] = [row['cycle_s'] for row in rows]
-        for key in ('peak_rss_mib', 'largest_mission_worker_peak_rss_mib', 'rss_after_imports_mib'):
-            best[kind][key] = max(row[key] for row in rows)
+        for label, (n_envs, workers) in variants.items():
+            for kind, path in encoder_paths.items():
+                runs[label][kind].append(run_training(kind, path, run_dir / f'run-{kind}-{label}-r{r}', cycles,
+                                                      n_envs, workers))
+    best = {label: {} for label in variants}
+    for label, by_kind in runs.items():
+        for kind, rows in by_kind.items():
+            best[label][kind] = dict(min(rows, key=lambda row: row['cycle_s']))
+            best[label][kind]['rounds_cycle_s'] = [row['cycle_s'] for row in rows]
+            for key in ('peak_rss_mib', 'largest_mission_worker_peak_rss_mib', 'rss_after_imports_mib'):
+                best[label][kind][key] = max(row[key] for row in rows)
     return best
 
 
@@ -231,18 +236,19 @@ def main(argv=None) -> int:
     sweep = args.n_envs or [PRESETS['default'].n_envs]
     figures: dict = {'config': {'preset': 'default', 'cycles': args.cycles, 'rounds': args.rounds,
                                 'decisions': args.decisions,
-                                'train_threads': 2, 'decision_threads': 1, 'n_envs': sweep},
+                                'train_threads': 2, 'decision_threads': 1, 'n_envs': sweep, 'workers': args.workers},
                      'encoders': {}, 'by_n_envs': {}}
     with tempfile.TemporaryDirectory(prefix='bench-training-') as tmp:
         tmp = Path(tmp)
         paths = {kind: make_encoder_artifact(kind, tmp / f'{kind}.npz', grid_size) for kind in ENCODERS}
-        for n_envs in sweep:    # encoders interleaved within one n_envs, so each ratio is from the same stretch
-            figures['by_n_envs'][str(n_envs)] = fastest_rounds(paths, tmp, str(n_envs), args.rounds, args.cycles,
-                                                               n_envs)
+        variants = {**{f'n{n_envs}': (n_envs, 1) for n_envs in sweep},
+                    **{f'w{workers}': (sweep[0], workers) for workers in args.workers}}
+        best = fastest_rounds(paths, tmp, variants, args.rounds, args.cycles)
+        figures['by_n_envs'] = {str(n_envs): best[f'n{n_envs}'] for n_envs in sweep}
         figures['encoders'] = figures['by_n_envs'][str(sweep[0])]
         figures['by_workers'] = {}
         for workers in args.workers:
-            runs = fastest_rounds(paths, tmp, f'w{workers}', args.rounds, args.cycles, sweep[0], workers)
+            runs = best[f'w{workers}']
             for kind in ENCODERS:
                 runs[kind]['cycle_time_vs_in_process'] = runs[kind]['cycle_s'] / figures['encoders'][kind]['cycle_s']
                 runs[kind]['collect_time_vs_in_process'] = (runs[kind]['collect_s']

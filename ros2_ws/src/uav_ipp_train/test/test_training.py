@@ -12,7 +12,7 @@ from uav_ipp_agent.features import ACTOR_PLANES
 from uav_ipp_sim.team_policies import ActorTeamPolicy
 from uav_ipp_train.learning.coma import ComaConfig
 from uav_ipp_train.learning.critic import CriticArchitecture
-from uav_ipp_train.learning.evaluation import run_missions
+from uav_ipp_train.learning.evaluation import run_missions, usable_cores
 from uav_ipp_train.learning.mappo import MappoConfig, MappoLearner
 from uav_ipp_train.learning.train_cli import main as train_main
 from uav_ipp_train.learning.training import (
@@ -155,6 +155,8 @@ def test_train_cli_runs_exports_and_refuses_bad_input(tmp_path, capsys):
                        '--no-progress', '--no-tensorboard', '--export', str(tmp_path / 'shipped.pt')]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary['cycles'] == 1 and summary['exported'] == str(tmp_path / 'shipped.pt')
+    # collection flew on one worker per usable core, at most the scenario's 2 missions (the same batches)
+    assert json.loads((out / 'config.json').read_text())['train']['workers'] == min(usable_cores(), 2)
     ActorPolicy.load(tmp_path / 'shipped.pt')
     assert train_main(['--preset', 'smoke', '--out', str(tmp_path / 'bad'), '--encoder', 'pca', '--no-progress']) == 2
     assert 'encoder_path' in capsys.readouterr().err
