@@ -1,6 +1,12 @@
 """MissionWorkers: missions stepped by worker processes give BatchedMissions' arrays bit for bit; failures of
 a worker become clear WorkerErrors; nothing is left in /dev/shm."""
 import glob
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -184,3 +190,39 @@ def test_bad_worker_counts_are_rejected(configs):
         MissionWorkers([(strip, 0)], workers=2)
     with pytest.raises(ValueError, match='encoder input size'):
         MissionWorkers([(strip, 2, -1)], workers=2)
+
+
+def test_ctrl_c_is_the_parents_to_handle_and_the_workers_end_with_it():
+    """SIGINT to the whole process group (Ctrl-C at a terminal) while the workers step: the parent's
+    KeyboardInterrupt closes the pool, no worker dies with a traceback of its own, and none outlives it."""
+    script = textwrap.dedent("""
+        import sys
+        import numpy as np
+        from uav_ipp_agent.mission import load_mission
+        from uav_ipp_sim.mission_workers import MissionWorkers
+        config = load_mission()
+        with MissionWorkers([(config, 2)], workers=2) as pool:
+            print(' '.join(str(p.pid) for p in pool._processes), flush=True)
+            try:
+                while True:
+                    pool.world(0).reset([1, 2])
+                    for _ in range(config.budget):
+                        pool.world(0).step(np.zeros((2, config.n_agents), np.int64))
+            except KeyboardInterrupt:
+                print('interrupted', flush=True)
+    """)
+    process = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, start_new_session=True)
+    try:
+        pids = [int(pid) for pid in process.stdout.readline().split()]
+        assert len(pids) == 2, process.stderr.read()
+        time.sleep(1.0)   # the workers are stepping
+        os.killpg(process.pid, signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert 'interrupted' in out and process.returncode == 0, err
+    assert 'Process uav-ipp-missions' not in err and 'Traceback' not in err, err
+    for pid in pids:
+        assert not os.path.exists(f'/proc/{pid}') or 'zombie' in open(f'/proc/{pid}/status').read()

@@ -28,12 +28,14 @@ A mission's results do not depend on the batch it flies in, the slot or the thre
 stepped by any number of workers gives the same arrays as one `BatchedMissions` of all its missions, bit
 for bit (uav_ipp_sim/test/test_mission_workers.py). Workers are started with 'spawn' (a fork of a process
 that runs torch or numba threads can deadlock), exit when their pipe closes (so they end with the process
-that started them, however it ends) and a worker that dies or fails turns into a `WorkerError` naming it.
+that started them, however it ends), leave Ctrl-C to that process, and a worker that dies or fails turns into a
+`WorkerError` naming it.
 """
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import tempfile
 import traceback
 import weakref
@@ -99,6 +101,9 @@ def _serve(conn, worlds: Sequence[tuple[MissionConfig, int, int, int, int, str]]
     count, buffer) and answer (world, method, args); observations of the buffer's shapes go into the world's
     buffer (answered None), the rest back through the pipe."""
     from .batched_world import BatchedMissions
+    # Ctrl-C at the terminal reaches the whole process group; it is the parent's to handle: it closes the pool
+    # and the workers end on its None or on the closed pipe, instead of each dying with a traceback mid-step.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     one_thread_per_process()
     missions, outputs = [], []
     for config, n_world, encoder_size, first, n, path in worlds:
