@@ -6,6 +6,7 @@ Examples (``train`` = ``python -m uav_ipp_train.learning.train_cli`` or ``ros2 r
     train --preset default --out runs/default --export ros2_ws/src/uav_ipp_agent/uav_ipp_agent/policies/default.pt
     train --preset default --encoder pca --encoder-path models/pca.npz --out runs/pca
     train --resume runs/default                                               # continue after a stop
+    train --preset default --workers 1 --out runs/lean     # collection in this process: the least memory
     tensorboard --logdir runs/default/tb
 
 Prints a JSON summary (first / best / last validation, where the policy is); exit status 2 on bad input.
