@@ -144,7 +144,7 @@ def run_episode(missions, timer: PartTimer | None, seeds: np.ndarray, rng) -> di
             'parts_s': parts}
 
 
-def _independent_process(conn, config, seeds, budget: int) -> None:
+def _independent_process(conn, config, seeds) -> None:
     """Spawned: its own BatchedMissions of len(seeds) missions on 1 numba thread; each b'go' on `conn` (with the
     episode's seed offset) runs one episode of random masked actions and sends back its run_episode figures."""
     numba.set_num_threads(1)
@@ -167,7 +167,7 @@ class IndependentProcesses:
         self.n_envs, self.conns, self.processes = len(seeds), [], []
         for share in np.array_split(seeds, n):
             parent, child = context.Pipe()
-            process = context.Process(target=_independent_process, args=(child, config, share, config.budget),
+            process = context.Process(target=_independent_process, args=(child, config, share),
                                       daemon=True)
             process.start()
             child.close()

@@ -307,27 +307,6 @@ class WorkerWorld:
     def _parts(self) -> list[np.ndarray]:
         return [part for part in self._pool.slices[self._index] if len(part)]
 
-    def _start(self, method: str, per_worker_args: list) -> tuple:
-        """A reset or a step, sent with the calls asked after the last one of its kind (module doc)."""
-        if self._since != 'ended':
-            self._after[self._since] = self._asked
-        self._asked, self._ready, self._since = [], {}, 'ended'
-        calls = self._after[method]
-        prepare = [[(name, args[w]) for name, args in calls] for w in range(len(per_worker_args))]
-        return method, calls, self._pool.send(self._index, method, per_worker_args, prepare=prepare)
-
-    def _stepped(self, started: tuple) -> list:
-        method, calls, holders = started
-        answers = self._pool.answers(holders)
-        results = [answer[0] for answer in answers]
-        prepared = [answer[1] for answer in answers]
-        if all(len(p) == len(calls) for p in prepared):   # empty after a step that ended the missions
-            for c, (name, args) in enumerate(calls):
-                if all(p[c][0] for p in prepared):
-                    self._ready[(name, args)] = [p[c][1] for p in prepared]
-        self._since = method if method == 'reset' or not all(np.all(r.terminated) for r in results) else 'ended'
-        return results
-
     def _ask(self, method: str, per_worker_args: list) -> list:
         """A call that reads the missions: its prepared answers if the last step brought them, else asked now."""
         args = tuple(tuple(a) for a in per_worker_args)
@@ -352,17 +331,34 @@ class WorkerWorld:
         return self._finish(self._begin('step', actions))
 
     def _begin(self, method: str, values) -> tuple:
-        """Send a reset (seeds) or a step (actions) to the workers without waiting (`_finish` reads it)."""
+        """Send a reset (seeds) or a step (actions) without waiting, with the calls asked after the last one of
+        its kind (module doc); `_finish` reads the answers."""
         if method == 'reset':
             values = np.broadcast_to(np.asarray(values, dtype=np.int64), (self.n_envs,))
         else:
             values = np.asarray(values, dtype=np.int64).reshape(self.n_envs, self.n_agents)
-        return self._start(method, [(values[part],) for part in self._parts()])
+        per_worker_args = [(values[part],) for part in self._parts()]
+        if self._since != 'ended':
+            self._after[self._since] = self._asked
+        self._asked, self._ready, self._since = [], {}, 'ended'
+        calls = self._after[method]
+        prepare = [[(name, args[w]) for name, args in calls] for w in range(len(per_worker_args))]
+        return method, calls, self._pool.send(self._index, method, per_worker_args, prepare=prepare)
 
     def _finish(self, started: tuple) -> StepResult | None:
-        results = self._stepped(started)
-        if started[0] == 'reset':
+        """The answers of `_begin`'s call; what the workers prepared with it is kept for the calls that follow."""
+        method, calls, holders = started
+        answers = self._pool.answers(holders)
+        results = [answer[0] for answer in answers]
+        prepared = [answer[1] for answer in answers]
+        if all(len(p) == len(calls) for p in prepared):   # empty after a step that ended the missions
+            for c, (name, args) in enumerate(calls):
+                if all(p[c][0] for p in prepared):
+                    self._ready[(name, args)] = [p[c][1] for p in prepared]
+        if method == 'reset':
+            self._since = 'reset'
             return None
+        self._since = 'ended' if all(np.all(r.terminated) for r in results) else 'step'
         return StepResult(*(np.concatenate([getattr(r, name) for r in results])
                             for name in ('rewards', 'terminated', 'executed_actions', 'entropy_reduction')))
 
@@ -417,7 +413,7 @@ def reset_worlds(worlds: Sequence, seeds: Sequence[np.ndarray]) -> None:
 def _all_worlds(worlds: Sequence, method: str, values: Sequence) -> list:
     """Every WorkerWorld's call sent, then every world's answer read in order. Every sent call is read even
     after a failure (the first is raised at the end), so that the pipes stay in step."""
-    started, results, failure = {}, [], None
+    started, failure = {}, None
     for i, (world, v) in enumerate(zip(worlds, values)):
         if isinstance(world, WorkerWorld):
             try:
@@ -425,17 +421,13 @@ def _all_worlds(worlds: Sequence, method: str, values: Sequence) -> list:
             except Exception as error:   # noqa: BLE001 - raised below, once the sent calls are read
                 failure = error
                 break
-    if failure is not None:
-        for i, world in enumerate(worlds):
-            if i in started:
-                try:
-                    world._finish(started[i])
-                except WorkerError:
-                    pass
-        raise failure
+    results = []
     for i, (world, v) in enumerate(zip(worlds, values)):
         try:
-            results.append(world._finish(started[i]) if i in started else getattr(world, method)(v))
+            if i in started:
+                results.append(world._finish(started[i]))
+            elif failure is None:
+                results.append(getattr(world, method)(v))
         except Exception as error:   # noqa: BLE001 - raised below, once the sent calls are read
             failure = failure or error
     if failure is not None:
