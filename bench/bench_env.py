@@ -145,8 +145,8 @@ def run_episode(missions, timer: PartTimer | None, seeds: np.ndarray, rng) -> di
 
 
 def _independent_process(conn, config, seeds) -> None:
-    """Spawned: its own BatchedMissions of len(seeds) missions on 1 numba thread; each b'go' on `conn` (with the
-    episode's seed offset) runs one episode of random masked actions and sends back its run_episode figures."""
+    """Spawned: its own BatchedMissions of len(seeds) missions on 1 numba thread; each seed offset received on
+    `conn` runs one episode of random masked actions and sends back its run_episode figures (None ends it)."""
     numba.set_num_threads(1)
     missions = BatchedMissions(config, len(seeds))
     rng = np.random.default_rng(int(seeds[0]))
@@ -164,7 +164,7 @@ class IndependentProcesses:
 
     def __init__(self, config, seeds: np.ndarray, n: int):
         context = multiprocessing.get_context('spawn')
-        self.n_envs, self.conns, self.processes = len(seeds), [], []
+        self.conns, self.processes = [], []
         for share in np.array_split(seeds, n):
             parent, child = context.Pipe()
             process = context.Process(target=_independent_process, args=(child, config, share),
